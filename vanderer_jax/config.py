@@ -1,0 +1,285 @@
+"""Frozen, validated configuration objects and the named presets.
+
+Every config is a frozen dataclass (hashable, so it can be a static argument of `jax.jit`).
+Each validates itself in `__post_init__` and raises `ValueError` with a message that says what
+was expected. Presets bundle them: `paper` (the paper's sizes, meant for a GPU), `cpu` (small
+enough for real-time guidance on a 2-core CPU), `tiny` (tests).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+STRATEGIES = (
+    "vanderer",  # CEM over the DP's initial noise, VCM novelty (ours)
+    "greedy",  # best VCM candidate of N, no CEM, no persistence
+    "random",  # NoMaD*: one DP sample, no guidance
+    "rnd",  # DP-RND: N candidates scored by online Random Network Distillation error
+    "no_frm",  # ablation: index-aligned per-patch L2 instead of reciprocal matching
+    "no_dp",  # ablation: Gaussian action candidates + CEM over actions
+    "nomad",  # NoMaD baseline: EfficientNet policy, first of 8 samples
+    "grad",  # gradient ascent on novelty w.r.t. the noise mean (differentiable variant)
+    "oracle_wm",  # diagnostic: candidates' futures rendered by the simulator, not predicted
+    "oracle_novelty",  # diagnostic: candidates scored by true geometric novelty
+)
+
+COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def _positive(obj, *names: str) -> None:
+    for n in names:
+        v = getattr(obj, n)
+        _check(v > 0, f"{type(obj).__name__}.{n} must be > 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Convolutional VAE, 8x spatial downsampling (3 stride-2 stages) to `latent_channels`."""
+
+    image_size: int = 128
+    latent_channels: int = 4
+    channels: tuple[int, ...] = (32, 64, 128)  # one entry per stride-2 stage
+    kl_weight: float = 1e-6
+    scale_factor: float = 1.0  # set from the training set so latents have ~unit variance
+
+    def __post_init__(self):
+        _positive(self, "image_size", "latent_channels", "scale_factor")
+        _check(len(self.channels) == 3, "VAEConfig.channels needs 3 entries (8x downsampling)")
+        _check(self.image_size % 8 == 0, f"VAEConfig.image_size must divide by 8, got {self.image_size}")
+
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // 8
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        return (self.latent_size, self.latent_size, self.latent_channels)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Our diffusion policy: context transformer over VAE patch tokens + ConditionalUnet1D."""
+
+    context_frames: int = 4  # T + 1 (current + T = 3 previous)
+    horizon: int = 8  # H waypoints
+    patch_size: int = 2
+    width: int = 256
+    depth: int = 6
+    heads: int = 8
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 3
+    n_groups: int = 8
+    time_embed_dim: int = 256
+    num_diffusion_steps: int = 10  # K
+    beta_schedule: str = "squaredcos_cap_v2"
+    waypoint_spacing: float = 5.0  # metres between waypoints at cruise speed (1 s apart at 5 m/s)
+    # NoMaD's normalisation of per-step deltas / spacing: min/max to [-1, 1]
+    action_min: tuple[float, float] = (-2.5, -4.0)
+    action_max: tuple[float, float] = (5.0, 4.0)
+
+    def __post_init__(self):
+        _positive(self, "context_frames", "horizon", "patch_size", "width", "depth", "heads",
+                  "kernel_size", "n_groups", "num_diffusion_steps", "waypoint_spacing")
+        down = 2 ** (len(self.down_dims) - 1)
+        _check(self.horizon % down == 0,
+               f"PolicyConfig.horizon={self.horizon} must be divisible by {down} "
+               f"(the UNet downsamples {len(self.down_dims) - 1} times)")
+        _check(self.width % self.heads == 0,
+               f"PolicyConfig.width={self.width} must be divisible by heads={self.heads}")
+        for d in self.down_dims:
+            _check(d % self.n_groups == 0, f"PolicyConfig.down_dims entry {d} must divide by n_groups={self.n_groups}")
+
+    @property
+    def action_dim(self) -> int:
+        return 2 * self.horizon
+
+
+@dataclass(frozen=True)
+class NoMaDConfig:
+    """NoMaD baseline: EfficientNet-B0-style frame encoder + 4-layer transformer over frame tokens."""
+
+    context_frames: int = 4
+    horizon: int = 8
+    image_size: int = 128
+    width_mult: float = 1.0  # EfficientNet width multiplier (1.0 = B0)
+    depth_mult: float = 1.0
+    encoding_size: int = 256
+    depth: int = 4
+    heads: int = 4
+    ff_dim: int = 1024
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 3
+    n_groups: int = 8
+    time_embed_dim: int = 256
+    num_diffusion_steps: int = 10
+    beta_schedule: str = "squaredcos_cap_v2"
+    num_samples: int = 8  # exploration: 8 samples, the first is executed
+    waypoint_spacing: float = 5.0
+    action_min: tuple[float, float] = (-2.5, -4.0)
+    action_max: tuple[float, float] = (5.0, 4.0)
+
+    def __post_init__(self):
+        _positive(self, "context_frames", "horizon", "image_size", "encoding_size", "depth", "heads",
+                  "num_diffusion_steps", "num_samples", "width_mult", "depth_mult")
+        down = 2 ** (len(self.down_dims) - 1)
+        _check(self.horizon % down == 0, f"NoMaDConfig.horizon={self.horizon} must be divisible by {down}")
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """CDiT navigation world model over VAE latents."""
+
+    context_frames: int = 4
+    patch_size: int = 2
+    width: int = 256
+    depth: int = 8
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    max_offset: int = 8  # time offsets 1..max_offset (policy calls) seen in training
+    num_train_timesteps: int = 1000
+    beta_schedule: str = "linear"
+    sample_steps: int = 5  # respaced deterministic (DDIM, eta=0) steps at rollout time
+    # normalisation of the action fed to the embedding: metres / action_scale, yaw in radians
+    action_scale: float = 5.0
+
+    def __post_init__(self):
+        _positive(self, "context_frames", "patch_size", "width", "depth", "heads", "max_offset",
+                  "num_train_timesteps", "sample_steps", "action_scale")
+        _check(self.width % self.heads == 0,
+               f"WorldModelConfig.width={self.width} must be divisible by heads={self.heads}")
+        _check(self.sample_steps <= self.num_train_timesteps,
+               "WorldModelConfig.sample_steps must be <= num_train_timesteps")
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """One guided step: candidates, CEM, the curiosity database and the strategy switch."""
+
+    strategy: str = "vanderer"
+    num_candidates: int = 32  # N
+    top_r: int = 4  # r elites
+    cem_iters: int = 2  # L
+    reset_period: int = 10  # P: reset the noise distribution to N(0, I) every P calls
+    min_std: float = 0.1  # CEM std floor
+    variance_threshold: float = 0.5  # metres: skip guidance if candidates' final waypoints spread less
+    db_capacity: int = 256  # ring buffer entries
+    db_stride: int = 2  # insert the current latent every db_stride calls
+    cost: str = "match_fraction"  # VCM cost; "paper" is the literal one
+    top_k_fraction: float = 0.32  # paper: 250 of 784 patches; default round(0.32 * patches)
+    match_stride: int = 1  # seed grid stride of the reciprocal matching
+    rollout_stride: int = 1  # waypoints per world-model step (1 = per-waypoint, H = one jump)
+    rnd_steps: int = 4  # optax steps per call of the online RND predictor
+    rnd_lr: float = 1e-3
+    grad_steps: int = 4  # gradient-guidance ascent steps
+    grad_lr: float = 0.3
+    soft_temperature: float = 0.05  # soft-min/soft-top-k temperature for gradient guidance
+    nomad_samples: int = 8
+
+    def __post_init__(self):
+        _check(self.strategy in STRATEGIES,
+               f"GuidanceConfig.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
+        _check(self.cost in COSTS, f"GuidanceConfig.cost must be one of {COSTS}, got {self.cost!r}")
+        _positive(self, "num_candidates", "top_r", "cem_iters", "reset_period", "min_std",
+                  "db_capacity", "db_stride", "top_k_fraction", "match_stride", "rollout_stride")
+        _check(self.top_r <= self.num_candidates,
+               f"GuidanceConfig.top_r={self.top_r} cannot exceed num_candidates={self.num_candidates}")
+        _check(0 < self.top_k_fraction <= 1, "GuidanceConfig.top_k_fraction must be in (0, 1]")
+        _check(self.variance_threshold >= 0, "GuidanceConfig.variance_threshold must be >= 0")
+
+    def top_k(self, num_patches: int) -> int:
+        return max(1, round(self.top_k_fraction * num_patches))
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The MJX town environment."""
+
+    town: str = "town01"
+    image_size: int = 128
+    fov_deg: float = 90.0
+    camera_height: float = 1.5
+    sim_dt: float = 0.05
+    substeps: int = 20  # simulation steps per policy call
+    cruise_speed: float = 5.0  # m/s
+    max_speed: float = 8.0
+    max_yaw_rate: float = 1.2  # rad/s, steering limit of a small car
+    exec_waypoints: int = 2  # W: first W waypoints tracked between replans
+    cell_size: float = 4.0  # coverage grid cell (16 m^2)
+    fog_distance: float = 120.0
+    far_clip: float = 200.0
+    render_k: int = 64  # nearest boxes considered per frame
+
+    def __post_init__(self):
+        _positive(self, "image_size", "fov_deg", "sim_dt", "substeps", "cruise_speed", "max_speed",
+                  "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k")
+        _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    nomad: NoMaDConfig = field(default_factory=NoMaDConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+    def replace(self, **sections) -> "Preset":
+        """`preset.replace(guidance={"num_candidates": 8})` -> a new preset, validated."""
+        out = {}
+        for k, v in sections.items():
+            cur = getattr(self, k)
+            out[k] = dataclasses.replace(cur, **v) if isinstance(v, dict) else v
+        return dataclasses.replace(self, **out)
+
+
+def _paper() -> Preset:
+    return Preset(name="paper")
+
+
+def _cpu() -> Preset:
+    # Small nets and fewer candidates so that one guided step is real-time on a 2-core CPU.
+    return Preset(
+        name="cpu",
+        policy=PolicyConfig(width=128, depth=4, heads=4, down_dims=(32, 64, 128), time_embed_dim=128),
+        nomad=NoMaDConfig(width_mult=0.5, depth_mult=0.5, encoding_size=128, depth=2,
+                          down_dims=(32, 64, 128), time_embed_dim=128),
+        world_model=WorldModelConfig(width=192, depth=6, heads=4, sample_steps=3),
+        guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=1, rollout_stride=4,
+                                db_capacity=128),
+    )
+
+
+def _tiny() -> Preset:
+    # For tests: everything tiny, compiles in seconds.
+    return Preset(
+        name="tiny",
+        vae=VAEConfig(image_size=32, channels=(8, 8, 8)),
+        policy=PolicyConfig(width=32, depth=1, heads=2, down_dims=(16, 32), n_groups=4,
+                            time_embed_dim=32, horizon=8),
+        nomad=NoMaDConfig(image_size=32, width_mult=0.25, depth_mult=0.25, encoding_size=32,
+                          depth=1, heads=2, ff_dim=64, down_dims=(16, 32), n_groups=4,
+                          time_embed_dim=32, num_samples=2),
+        world_model=WorldModelConfig(width=32, depth=1, heads=2, num_train_timesteps=100,
+                                     sample_steps=2),
+        guidance=GuidanceConfig(num_candidates=4, top_r=2, cem_iters=1, db_capacity=8,
+                                rollout_stride=8, rnd_steps=1, grad_steps=1, nomad_samples=2),
+        env=EnvConfig(image_size=32, render_k=16),
+    )
+
+
+PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+
+
+def get_preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()
