@@ -1,0 +1,141 @@
+"""The exploration driver: a policy (any guidance strategy) drives the car in an MJX town.
+
+Two drivers over the same pure pieces:
+
+- `explore(...)`: a Python loop over policy calls that calls the jitted `env.step` and the jitted
+  guided step, with a progress bar; records everything a run report needs.
+- `run_episode(...)`: the whole run as ONE jittable function (`lax.scan` over calls), for batched
+  sweeps: `jax.jit(jax.vmap(run_episode, ...))` over seeds (and towns), as purejaxrl does.
+
+Both produce the same `EpisodeTrace` for the same key (tested).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vanderer_jax import guidance
+from vanderer_jax.config import Preset
+
+
+class EpisodeTrace(NamedTuple):
+    """Per policy call records (leading axis = calls)."""
+
+    positions: jax.Array  # (calls, substeps, 2) car position at every simulation step
+    poses: jax.Array  # (calls, 3) pose after the call (evaluation only)
+    waypoints: jax.Array  # (calls, H, 2) executed plan, robot frame at the call
+    candidates: jax.Array  # (calls, N, H, 2)
+    novelty: jax.Array  # (calls, N)
+    chosen: jax.Array  # (calls,)
+    guided: jax.Array  # (calls,)
+    nonfinite: jax.Array  # (calls,)
+    in_collision: jax.Array  # (calls,)
+    start_pose: jax.Array  # (3,) pose at reset
+
+
+def _push_frame(frames, rgb):
+    """Slide the context window: drop the oldest frame, append the newest."""
+    return jnp.concatenate([frames[1:], rgb[None]], axis=0)
+
+
+def _initial_frames(cfg: Preset, rgb):
+    # Before the robot has a history, the first frame stands in for the missing ones.
+    return jnp.repeat(rgb[None], cfg.policy.context_frames, axis=0)
+
+
+def _pose(state):
+    return state.info["pose"]
+
+
+def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
+                reset_key=None):
+    """A whole exploration run as one pure function (jit with cfg, env, num_calls static).
+
+    Returns (final env state, final memory, EpisodeTrace).
+    """
+    k_reset, k_run = jax.random.split(key) if reset_key is None else (reset_key, key)
+    state = env.reset(k_reset)
+    frames = _initial_frames(cfg, state.obs["rgb"])
+    memory = guidance.init_memory(params, cfg)
+    start = _pose(state)
+
+    def one_call(carry, k):
+        state, frames, memory = carry
+        wp, memory, info = guidance._guided_step(params, cfg, frames, memory, k)
+        state = env.step(state, wp)
+        frames = _push_frame(frames, state.obs["rgb"])
+        rec = (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty,
+               info.chosen, info.guided, info.nonfinite, state.info["in_collision"])
+        return (state, frames, memory), rec
+
+    (state, frames, memory), rec = jax.lax.scan(one_call, (state, frames, memory),
+                                                jax.random.split(k_run, num_calls))
+    return state, memory, EpisodeTrace(*rec, start_pose=start)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "env", "num_calls"))
+def run_episode_jit(params, cfg, env, key, num_calls):
+    return run_episode(params, cfg, env, key, num_calls)
+
+
+def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
+            progress: bool = True, record_frames: bool = False):
+    """Python-loop driver with a progress bar. Returns (final state, trace, timing, frames)."""
+    from tqdm.auto import tqdm
+
+    k_reset, k_run = jax.random.split(key)
+    step_env = jax.jit(env.step)
+    step_policy = guidance.make_guided_step(cfg)
+    state = jax.jit(env.reset)(k_reset)
+    frames = _initial_frames(cfg, state.obs["rgb"])
+    memory = guidance.init_memory(params, cfg)
+    start = _pose(state)
+    keys = jax.random.split(k_run, num_calls)
+    recs, video = [], []
+    policy_s, env_s = [], []
+    for i in tqdm(range(num_calls), disable=not progress, desc=f"explore {cfg.guidance.strategy}",
+                  unit="call"):
+        t0 = time.perf_counter()
+        wp, memory, info = step_policy(params, frames, memory, keys[i])
+        wp.block_until_ready()
+        t1 = time.perf_counter()
+        state = step_env(state, wp)
+        frames = _push_frame(frames, state.obs["rgb"])
+        frames.block_until_ready()
+        t2 = time.perf_counter()
+        policy_s.append(t1 - t0)
+        env_s.append(t2 - t1)
+        recs.append((state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty,
+                     info.chosen, info.guided, info.nonfinite, state.info["in_collision"]))
+        if record_frames:
+            video.append(np.asarray(state.obs["rgb"]))
+    stacked = [jnp.stack(x) for x in zip(*recs)]
+    trace = EpisodeTrace(*stacked, start_pose=start)
+    timing = {
+        "first_policy_call_s": policy_s[0],  # includes compilation
+        "policy_call_s_median": float(np.median(policy_s[1:])) if num_calls > 1 else policy_s[0],
+        "env_call_s_median": float(np.median(env_s[1:])) if num_calls > 1 else env_s[0],
+    }
+    return state, trace, timing, video
+
+
+def summarize(state, trace: EpisodeTrace) -> dict[str, Any]:
+    """Metrics of a run, as plain Python numbers (the paper's Area / APL / PF)."""
+    m = {k: float(v) for k, v in state.metrics.items()}
+    out = {
+        "area_m2": m["area_m2"],
+        "path_length_m": m["path_length_m"],
+        "apl_m": m["apl_m"],
+        "pf_percent": m["pf_percent"],
+        "collisions": m.get("collisions", float("nan")),
+        "policy_calls": int(m["policy_calls"]),
+        "guided_fraction": float(jnp.mean(trace.guided.astype(jnp.float32))),
+        "nonfinite_calls": int(jnp.sum(trace.nonfinite)),
+    }
+    return out

@@ -1,0 +1,370 @@
+"""One guided step of VANDERER and of every baseline / ablation, as ONE jitted pure function.
+
+`guided_step(params, cfg, frames, memory, key) -> (waypoints, memory, info)` does DESIGN.md
+section 1 steps 1-6: VAE encode of the context frames, context transformer, N initial noises from
+the persistent CEM distribution, K-step DDPM for all candidates (common random numbers per
+candidate, so noise -> action is a deterministic map), world-model rollout of all candidates,
+curiosity (VCM) novelty of the final predicted latents against the database, L CEM iterations
+with a variance gate, the executed sample, the database insert and the periodic reset.
+
+The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share this one function:
+
+  vanderer   CEM over the DP's initial noise, VCM novelty (ours)
+  no_frm     vanderer with index-aligned L2 instead of reciprocal matching (ablation)
+  greedy     N candidates from N(0, I), the most novel is executed; no CEM, no persistence
+  random     NoMaD*: one DP sample from N(0, I)
+  rnd        DP-RND: N candidates scored by Random Network Distillation error of their predicted
+             future; the predictor is trained online on the database inside the same jit
+  no_dp      Gaussian action candidates in normalised action space + CEM over actions
+  nomad      the EfficientNet NoMaD policy on raw frames, first of `nomad_samples` samples
+  grad       gradient ascent on a smooth novelty w.r.t. the noise mean, through DP, WM and VCM
+
+Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from vanderer_jax import cem, matching, policy, world_model
+from vanderer_jax.config import Preset
+from vanderer_jax.nets import rnd as rnd_net
+from vanderer_jax.nets import vae as vae_net
+
+GUIDED_STRATEGIES = ("vanderer", "no_frm", "no_dp", "grad")  # persistent CEM distribution
+CANDIDATE_STRATEGIES = ("vanderer", "no_frm", "no_dp", "grad", "greedy", "rnd")  # use the WM
+
+
+class GuidanceParams(NamedTuple):
+    """Every network's parameters that a guided step may need (unused ones may be None)."""
+
+    vae: Any
+    policy: Any = None
+    world_model: Any = None
+    nomad: Any = None
+    rnd_target: Any = None  # fixed random target of DP-RND
+    rnd_predictor_init: Any = None  # initial predictor of DP-RND (trained online in memory)
+
+
+class Memory(NamedTuple):
+    """Everything a guided step carries to the next one. Fixed shapes."""
+
+    database: jax.Array  # (M, h, w, c) past latents, ring buffer
+    valid: jax.Array  # (M,) bool
+    insert_at: jax.Array  # () int32, next ring slot
+    cem: cem.CEMState  # noise (or action) distribution, (2H,)
+    calls: jax.Array  # () int32, policy calls so far
+    rnd_predictor: Any  # DP-RND predictor params (None otherwise)
+    rnd_opt: Any  # its optax state
+
+
+class StepInfo(NamedTuple):
+    novelty: jax.Array  # (N,) scores of the last CEM iteration's candidates (-inf where unused)
+    candidates: jax.Array  # (N, H, 2) candidate waypoints of the last iteration (metres)
+    chosen: jax.Array  # () int32, index of the executed candidate when one was executed, else -1
+    executed_novelty: jax.Array  # () novelty of the executed plan as the VCM scored it (nan if unscored)
+    guided: jax.Array  # () bool: guidance changed the distribution this call
+    nonfinite: jax.Array  # () bool: non-finite scores were seen and ignored
+    spread: jax.Array  # () metres: std of the candidates' final waypoints
+
+
+def _num_candidates(cfg: Preset) -> int:
+    return cfg.guidance.nomad_samples if cfg.guidance.strategy == "nomad" else cfg.guidance.num_candidates
+
+
+def _rnd_optimizer(cfg: Preset):
+    return optax.adam(cfg.guidance.rnd_lr)
+
+
+def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
+    """A fresh memory: empty database, N(0, I) distribution, zero calls."""
+    g, p = cfg.guidance, cfg.policy
+    latent_shape = cfg.vae.latent_shape
+    if g.strategy == "rnd":
+        if params.rnd_predictor_init is None:
+            raise ValueError("strategy 'rnd' needs GuidanceParams.rnd_predictor_init and rnd_target")
+        pred = params.rnd_predictor_init
+        opt = _rnd_optimizer(cfg).init(pred)
+    else:
+        pred, opt = None, None
+    return Memory(
+        database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
+        valid=jnp.zeros((g.db_capacity,), bool),
+        insert_at=jnp.zeros((), jnp.int32),
+        cem=cem.init(p.action_dim),
+        calls=jnp.zeros((), jnp.int32),
+        rnd_predictor=pred,
+        rnd_opt=opt,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# building blocks (each pure; `benchmarks/guidance_latency.py` times them one by one)
+
+
+def encode_frames(params: GuidanceParams, cfg: Preset, frames: jax.Array) -> jax.Array:
+    """(T+1, S, S, 3) uint8 -> (T+1, h, w, c) scaled latents."""
+    return vae_net.vae_encode(params.vae, cfg.vae, frames)
+
+
+def noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
+    """(N, 2H) initial noises -> (N, H, 2) waypoints (metres, robot frame)."""
+    n = noise_flat.shape[0]
+    x_T = noise_flat.reshape(n, cfg.policy.horizon, 2)
+    actions = policy.denoise_actions(params.policy, cfg.policy, c_t, x_T, chain_noise)
+    return policy.deltas_to_waypoints(policy.unnormalize_deltas(actions, cfg.policy), cfg.policy)
+
+
+def actions_to_waypoints(cfg: Preset, actions_flat):
+    """no_dp: (N, 2H) normalised actions (clipped to [-1, 1]) -> (N, H, 2) waypoints."""
+    n = actions_flat.shape[0]
+    a = jnp.clip(actions_flat.reshape(n, cfg.policy.horizon, 2), -1.0, 1.0)
+    return policy.deltas_to_waypoints(policy.unnormalize_deltas(a, cfg.policy), cfg.policy)
+
+
+def imagine_final_latents(params, cfg: Preset, latents, waypoints, key):
+    """World-model rollout of every candidate; returns each one's final predicted latent."""
+    keys = jax.random.split(key, waypoints.shape[0])
+    roll = functools.partial(
+        world_model.rollout, params.world_model, cfg.world_model, latents,
+        rollout_stride=cfg.guidance.rollout_stride,
+    )
+    futures = jax.vmap(lambda w, k: roll(w, k))(waypoints, keys)  # (N, steps, h, w, c)
+    return futures[:, -1]
+
+
+def score_novelty(cfg: Preset, final_latents, memory: Memory, cost: str | None = None):
+    """VCM novelty of (N, h, w, c) against the database: (N,), +inf where nothing is known."""
+    g = cfg.guidance
+    h, w, _ = cfg.vae.latent_shape
+    cost = cost or ("aligned_l2" if g.strategy == "no_frm" else g.cost)
+    return matching.novelty(final_latents, memory.database, memory.valid, g.top_k(h * w),
+                            cost=cost, stride=g.match_stride)
+
+
+def candidate_spread(waypoints):
+    """Std of the candidates' final waypoints, metres (the variance gate's statistic)."""
+    return jnp.sqrt(jnp.sum(jnp.var(waypoints[:, -1, :], axis=0)))
+
+
+def soft_novelty(cfg: Preset, final_latents, memory: Memory):
+    """A smooth stand-in of the match-fraction novelty, for gradient guidance.
+
+    Soft mutual nearest neighbours: P_ab (softmax over b of -d/tau) times P_ba; the soft match
+    fraction is the mean over query patches of sum_j P_ab[i, j] P_ba[j, i]. Soft-min over the
+    valid database entries with the same temperature.
+    """
+    tau = cfg.guidance.soft_temperature
+
+    def pair(q, e):
+        a, b = q.reshape(-1, q.shape[-1]), e.reshape(-1, e.shape[-1])
+        d = jnp.sqrt(matching.pairwise_sq_dists(a, b) + 1e-8)
+        scale = jnp.mean(d) + 1e-6
+        p_ab = jax.nn.softmax(-d / (tau * scale), axis=1)
+        p_ba = jax.nn.softmax(-d / (tau * scale), axis=0)
+        return 1.0 - jnp.mean(jnp.sum(p_ab * p_ba, axis=1))
+
+    dist = jax.vmap(lambda q: jax.vmap(lambda e: pair(q, e))(memory.database))(final_latents)
+    dist = jnp.where(memory.valid[None, :], dist, jnp.inf)
+    # soft-min: -tau_s * logsumexp(-d / tau_s)
+    t = 0.02
+    return -t * jax.nn.logsumexp(-dist / t, axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# the guided step
+
+
+def _insert(memory: Memory, cfg: Preset, latent) -> Memory:
+    do = (memory.calls % cfg.guidance.db_stride) == 0
+    i = memory.insert_at
+    db = jnp.where(do, memory.database.at[i].set(latent), memory.database)
+    valid = jnp.where(do, memory.valid.at[i].set(True), memory.valid)
+    nxt = jnp.where(do, (i + 1) % cfg.guidance.db_capacity, i)
+    return memory._replace(database=db, valid=valid, insert_at=nxt.astype(jnp.int32))
+
+
+def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
+    """A few optax steps of the RND predictor on the valid database entries."""
+    opt = _rnd_optimizer(cfg)
+    w = memory.valid.astype(jnp.float32)
+
+    def loss_fn(pred):
+        err = rnd_net.rnd_error(params.rnd_target, pred, memory.database)
+        return jnp.sum(err * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+    def one(carry, _):
+        pred, st = carry
+        grads = jax.grad(loss_fn)(pred)
+        upd, st = opt.update(grads, st, pred)
+        return (optax.apply_updates(pred, upd), st), None
+
+    (pred, st), _ = jax.lax.scan(one, (memory.rnd_predictor, memory.rnd_opt), None,
+                                 length=cfg.guidance.rnd_steps)
+    return memory._replace(rnd_predictor=pred, rnd_opt=st)
+
+
+def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key):
+    g, pc = cfg.guidance, cfg.policy
+    strategy = g.strategy
+    n = _num_candidates(cfg)
+    k_chain, k_iter, k_final, k_wm, k_final_chain = jax.random.split(key, 5)
+    h_steps = pc.horizon
+
+    if strategy == "nomad":
+        c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
+        x_T = jax.random.normal(k_final, (n, cfg.nomad.horizon, 2))
+        chain = jax.random.normal(k_chain, (cfg.nomad.num_diffusion_steps, n, cfg.nomad.horizon, 2))
+        actions = policy.denoise_actions_nomad(params.nomad, cfg.nomad, c_t, x_T, chain)
+        cands = policy.deltas_to_waypoints(policy.unnormalize_deltas(actions, cfg.nomad), cfg.nomad)
+        info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=cands,
+                        chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
+                        guided=jnp.array(False), nonfinite=jnp.array(False),
+                        spread=candidate_spread(cands))
+        memory = memory._replace(calls=memory.calls + 1)
+        return cands[0], memory, info
+
+    latents = encode_frames(params, cfg, frames)
+    memory = _insert(memory, cfg, latents[-1])  # the current view is "visited" from now on
+    c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
+    # Common random numbers: one fixed chain of per-step noises per candidate slot.
+    chain = jax.random.normal(k_chain, (pc.num_diffusion_steps, n, h_steps, 2))
+
+    def propose(flat, chain_noise=None):
+        if strategy == "no_dp":
+            return actions_to_waypoints(cfg, flat)
+        if chain_noise is None:
+            chain_noise = chain[:, : flat.shape[0]]
+        return noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
+
+    def evaluate(waypoints, k):
+        finals = imagine_final_latents(params, cfg, latents, waypoints, k)
+        if strategy == "rnd":
+            return rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals)
+        return score_novelty(cfg, finals, memory)
+
+    base = cem.init(pc.action_dim)
+    if strategy == "random":
+        wp = propose(cem.sample(base, k_final, 1))
+        info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=jnp.repeat(wp, n, 0),
+                        chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
+                        guided=jnp.array(False), nonfinite=jnp.array(False),
+                        spread=jnp.zeros(()))
+        return wp[0], memory._replace(calls=memory.calls + 1), info
+
+    if strategy in ("greedy", "rnd"):
+        flat = cem.sample(base, k_iter, n)
+        cands = propose(flat)
+        scores = evaluate(cands, k_wm)
+        finite = jnp.isfinite(scores)
+        nonfinite = jnp.any(jnp.isnan(scores))
+        best = jnp.argmax(jnp.where(finite, scores, -jnp.inf)).astype(jnp.int32)
+        any_finite = jnp.any(finite)
+        chosen = jnp.where(any_finite, best, 0)
+        if strategy == "rnd":
+            memory = _train_rnd(params, cfg, memory)
+        info = StepInfo(novelty=scores, candidates=cands, chosen=chosen,
+                        executed_novelty=scores[chosen], guided=any_finite,
+                        nonfinite=nonfinite, spread=candidate_spread(cands))
+        return cands[chosen], memory._replace(calls=memory.calls + 1), info
+
+    # --- persistent-distribution strategies: vanderer, no_frm, no_dp, grad
+    state = memory.cem
+
+    if strategy == "grad":
+        def objective(mean, k):
+            cands = propose(mean[None])
+            finals = imagine_final_latents(params, cfg, latents, cands, k)
+            return soft_novelty(cfg, finals, memory)[0]
+
+        def ascend(carry, k):
+            mean, _ = carry
+            val, grad = jax.value_and_grad(objective)(mean, k)
+            ok = jnp.isfinite(val) & jnp.all(jnp.isfinite(grad))
+            mean = jnp.where(ok, mean + g.grad_lr * grad, mean)
+            return (mean, ok), val
+
+        (mean, ok), vals = jax.lax.scan(ascend, (state.mean, jnp.array(True)),
+                                        jax.random.split(k_iter, g.grad_steps))
+        guided = ok & jnp.any(memory.valid)
+        new_state = state._replace(mean=jnp.where(guided, mean, state.mean))
+        cands = propose(cem.sample(new_state, k_wm, n))
+        scores = jnp.full((n,), -jnp.inf)
+        nonfinite = ~ok
+        iter_info = (scores, cands, guided, nonfinite)
+        state = new_state
+    else:
+        def cem_iter(st, k):
+            k_s, k_e = jax.random.split(k)
+            flat = cem.sample(st, k_s, n)
+            cands = propose(flat)
+            scores = evaluate(cands, k_e)
+            nonfinite = jnp.any(jnp.isnan(scores))
+            known = jnp.any(jnp.isfinite(scores))  # +inf everywhere = empty database
+            spread = candidate_spread(cands)
+            guided = known & ~nonfinite & (spread >= g.variance_threshold)
+            upd = cem.update(st, flat, scores, g.top_r, g.min_std)
+            st = jax.tree.map(lambda a, b: jnp.where(guided, a, b), upd, st)
+            return st, (scores, cands, guided, nonfinite)
+
+        state, hist = jax.lax.scan(cem_iter, state, jax.random.split(k_iter, g.cem_iters))
+        scores, cands = hist[0][-1], hist[1][-1]
+        guided, nonfinite = jnp.any(hist[2]), jnp.any(hist[3])
+        iter_info = (scores, cands, guided, nonfinite)
+
+    scores, cands, guided, nonfinite = iter_info
+    final_flat = cem.sample(state, k_final, 1)
+    # the executed sample uses its own chain noise, drawn from the same common-noise family
+    wp = propose(final_flat, jax.random.normal(k_final_chain, (pc.num_diffusion_steps, 1, h_steps, 2)))
+    calls = memory.calls + 1
+    reset = (calls % g.reset_period) == 0
+    state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)
+    info = StepInfo(novelty=scores, candidates=cands, chosen=jnp.array(-1, jnp.int32),
+                    executed_novelty=jnp.array(jnp.nan), guided=guided, nonfinite=nonfinite,
+                    spread=candidate_spread(cands))
+    return wp[0], memory._replace(cem=state, calls=calls), info
+
+
+guided_step = jax.jit(_guided_step, static_argnames=("cfg",))
+guided_step.__doc__ = """guided_step(params, cfg, frames, memory, key) -> (waypoints (H, 2), memory, info)
+
+frames: (T+1, S, S, 3) uint8, oldest first, the current frame last. Jitted; `cfg` is static.
+Batch environments with `jax.vmap(guided_step, in_axes=(None, None, 0, 0, 0))`: see
+`batched_guided_step`.
+"""
+
+
+def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False):
+    """A jitted step specialised to `cfg`: `step(params, frames, memory, key)`.
+
+    `donate=True` lets XLA reuse the memory's buffers in place (the caller must not reuse the
+    memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory
+    and key (params shared).
+    """
+    fn = functools.partial(_guided_step, cfg=cfg)
+    fn = lambda params, frames, memory, key, _f=fn: _f(params, frames=frames, memory=memory, key=key)
+    if batched:
+        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0))
+    return jax.jit(fn, donate_argnums=(2,) if donate else ())
+
+
+def validate_inputs(cfg: Preset, frames, memory: Memory | None = None) -> None:
+    """Shape checks at the public boundary (outside jit), with messages that say what was expected."""
+    s = cfg.vae.image_size
+    t1 = cfg.policy.context_frames
+    shape = tuple(frames.shape)
+    if shape[-4:] != (t1, s, s, 3):
+        raise ValueError(f"frames must have shape (..., {t1}, {s}, {s}, 3) (context frames, oldest first, "
+                         f"uint8 RGB), got {shape}")
+    if frames.dtype != jnp.uint8:
+        raise ValueError(f"frames must be uint8 RGB, got dtype {frames.dtype}")
+    if memory is not None:
+        want = (cfg.guidance.db_capacity, *cfg.vae.latent_shape)
+        if tuple(memory.database.shape[-4:]) != want:
+            raise ValueError(f"memory.database must have shape (..., {want}), got {memory.database.shape}; "
+                             "build it with init_memory(params, cfg) for this config")

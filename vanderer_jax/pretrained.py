@@ -1,0 +1,80 @@
+"""Assemble `GuidanceParams` for a preset: shipped weights, or random ones for tests/benchmarks.
+
+Shipped files live in `vanderer_jax/weights/` (see its manifest): `vae`, `policy` (base, plus
+per-town fine-tunes `policy_<town>`), `nomad` (`nomad_<town>`), `world_model`. DP-RND's
+target and initial predictor are random by design and drawn from a fixed key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+from vanderer_jax import policy, world_model
+from vanderer_jax.config import Preset
+from vanderer_jax.guidance import GuidanceParams
+from vanderer_jax.nets import rnd as rnd_net
+from vanderer_jax.nets import vae as vae_net
+
+# Which nets each strategy needs (the VAE always).
+NEEDS = {
+    "vanderer": ("policy", "world_model"),
+    "no_frm": ("policy", "world_model"),
+    "greedy": ("policy", "world_model"),
+    "grad": ("policy", "world_model"),
+    "rnd": ("policy", "world_model"),
+    "no_dp": ("world_model",),
+    "random": ("policy",),
+    "nomad": ("nomad",),
+    "oracle_wm": ("policy",),
+    "oracle_novelty": ("policy",),
+}
+
+
+def random_params(cfg: Preset, key) -> GuidanceParams:
+    """Randomly initialised nets of the preset's sizes (tests, benchmarks: NOT a trained agent)."""
+    k = jax.random.split(key, 6)
+    latent_shape = cfg.vae.latent_shape
+    target, predictor = rnd_net.init_rnd(k[4], latent_shape)
+    return GuidanceParams(
+        vae=vae_net.init_vae(k[0], cfg.vae),
+        policy=policy.init_policy(k[1], cfg.policy, latent_shape),
+        world_model=world_model.init_world_model(k[2], cfg.world_model, latent_shape),
+        nomad=policy.init_nomad(k[3], cfg.nomad),
+        rnd_target=target,
+        rnd_predictor_init=predictor,
+    )
+
+
+def load_params(cfg: Preset, strategy: str, town: str | None = None,
+                weights_dir: str | None = None) -> tuple[GuidanceParams, Preset, dict]:
+    """Shipped (or `weights_dir`) weights for `strategy` in `town`.
+
+    Returns (params, cfg with the VAE scale factor of the trained VAE, manifests). Raises
+    FileNotFoundError naming the file when one is missing.
+    """
+    from vanderer_jax import weights as W
+
+    templates = random_params(cfg, jax.random.key(0))
+    manifests = {}
+
+    def get(name, template, expected, per_town):
+        params, manifest = W.load_weights(name, template, town=town if per_town else None,
+                                          expected_config=expected, weights_dir=weights_dir)
+        manifests[name] = manifest
+        return params
+
+    vae = get("vae", templates.vae, None, False)
+    scale = manifests["vae"].get("scale_factor")
+    if scale:
+        cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, scale_factor=float(scale)))
+    need = NEEDS[strategy]
+    out = templates._replace(vae=vae)
+    if "policy" in need:
+        out = out._replace(policy=get("policy", templates.policy, cfg.policy, True))
+    if "world_model" in need:
+        out = out._replace(world_model=get("world_model", templates.world_model, cfg.world_model, False))
+    if "nomad" in need:
+        out = out._replace(nomad=get("nomad", templates.nomad, cfg.nomad, True))
+    return out, cfg, manifests
