@@ -245,8 +245,12 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     def evaluate(waypoints, k):
         finals = imagine_final_latents(params, cfg, latents, waypoints, k)
         if strategy == "rnd":
-            return rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals)
-        return score_novelty(cfg, finals, memory)
+            scores = rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals)
+        else:
+            scores = score_novelty(cfg, finals, memory)
+        # A non-finite prediction makes its score NaN whatever the cost would say of it.
+        ok = jnp.all(jnp.isfinite(finals.reshape(finals.shape[0], -1)), axis=1)
+        return jnp.where(ok, scores, jnp.nan)
 
     base = cem.init(pc.action_dim)
     if strategy == "random":

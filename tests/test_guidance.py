@@ -1,0 +1,125 @@
+"""guided_step: every strategy runs, is deterministic, vmaps, survives NaNs, keeps fixed shapes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vanderer_jax import guidance, pretrained
+from vanderer_jax.config import get_preset
+
+TINY = get_preset("tiny")
+
+
+@pytest.fixture(scope="module")
+def params():
+    return pretrained.random_params(TINY, jax.random.key(0))
+
+
+def _frames(key, cfg=TINY, batch=()):
+    s = cfg.vae.image_size
+    return jax.random.randint(key, (*batch, cfg.policy.context_frames, s, s, 3), 0, 256).astype(jnp.uint8)
+
+
+def _run(params, cfg, calls, key):
+    step = guidance.make_guided_step(cfg)
+    memory = guidance.init_memory(params, cfg)
+    outs = []
+    for i in range(calls):
+        k_f, k_s = jax.random.split(jax.random.fold_in(key, i))
+        wp, memory, info = step(params, _frames(k_f, cfg), memory, k_s)
+        outs.append((wp, info))
+    return outs, memory
+
+
+@pytest.mark.parametrize("strategy", ["vanderer", "greedy", "random", "rnd", "no_frm", "no_dp",
+                                      "nomad", "grad"])
+def test_every_strategy_runs(params, strategy):
+    cfg = TINY.replace(guidance={"strategy": strategy, "variance_threshold": 0.0})
+    outs, memory = _run(params, cfg, 3, jax.random.key(1))
+    h = cfg.policy.horizon
+    for wp, info in outs:
+        assert wp.shape == (h, 2)
+        assert bool(jnp.all(jnp.isfinite(wp)))
+        assert info.candidates.shape[1:] == (h, 2)
+    assert int(memory.calls) == 3
+
+
+def test_same_key_same_output(params):
+    cfg = TINY.replace(guidance={"variance_threshold": 0.0})
+    a, ma = _run(params, cfg, 3, jax.random.key(7))
+    b, mb = _run(params, cfg, 3, jax.random.key(7))
+    for (wa, ia), (wb, ib) in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(wa), np.asarray(wb))
+        np.testing.assert_array_equal(np.asarray(ia.novelty), np.asarray(ib.novelty))
+    np.testing.assert_array_equal(np.asarray(ma.cem.mean), np.asarray(mb.cem.mean))
+
+
+def test_guidance_moves_the_distribution(params):
+    """With a database and spread candidates, CEM must change the noise mean."""
+    cfg = TINY.replace(guidance={"variance_threshold": 0.0, "reset_period": 100})
+    outs, memory = _run(params, cfg, 3, jax.random.key(3))
+    assert any(bool(info.guided) for _, info in outs)
+    assert float(jnp.abs(memory.cem.mean).sum()) > 0
+
+
+def test_vmap_over_environments_equals_single_runs(params):
+    cfg = TINY.replace(guidance={"variance_threshold": 0.0})
+    single = guidance.make_guided_step(cfg)
+    batched = guidance.make_guided_step(cfg, batched=True)
+    frames = _frames(jax.random.key(2), batch=(2,))
+    keys = jax.random.split(jax.random.key(4), 2)
+    mem = guidance.init_memory(params, cfg)
+    mem2 = jax.tree.map(lambda x: jnp.stack([x, x]), mem)
+    wb, mb, ib = batched(params, frames, mem2, keys)
+    for e in range(2):
+        w, m, i = single(params, frames[e], mem, keys[e])
+        np.testing.assert_allclose(np.asarray(wb[e]), np.asarray(w), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(ib.novelty[e]), np.asarray(i.novelty), rtol=1e-5, atol=1e-5)
+
+
+def test_nonfinite_world_model_falls_back(params):
+    cfg = TINY.replace(guidance={"variance_threshold": 0.0})
+    bad = params._replace(world_model=jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), params.world_model))
+    step = guidance.make_guided_step(cfg)
+    memory = guidance.init_memory(bad, cfg)
+    wp, memory, info = step(bad, _frames(jax.random.key(0)), memory, jax.random.key(1))
+    assert bool(info.nonfinite)
+    assert not bool(info.guided)
+    assert bool(jnp.all(jnp.isfinite(wp)))
+    np.testing.assert_array_equal(np.asarray(memory.cem.mean), 0.0)
+
+
+def test_database_ring_buffer_keeps_its_shape_and_compiles_once(params):
+    cfg = TINY.replace(guidance={"db_capacity": 3, "db_stride": 1, "strategy": "greedy"})
+    step = guidance.make_guided_step(cfg)
+    memory = guidance.init_memory(params, cfg)
+    shape = memory.database.shape
+    for i in range(5):
+        _, memory, _ = step(params, _frames(jax.random.key(i)), memory, jax.random.key(i))
+        assert memory.database.shape == shape
+    assert int(memory.valid.sum()) == 3
+    assert int(memory.insert_at) == 5 % 3
+    assert step._cache_size() == 1
+
+
+def test_db_stride_subsamples(params):
+    cfg = TINY.replace(guidance={"db_capacity": 8, "db_stride": 2, "strategy": "greedy"})
+    _, memory = _run(params, cfg, 5, jax.random.key(0))
+    assert int(memory.valid.sum()) == 3  # calls 0, 2, 4
+
+
+def test_validate_inputs():
+    with pytest.raises(ValueError, match="frames must have shape"):
+        guidance.validate_inputs(TINY, jnp.zeros((3, 32, 32, 3), jnp.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        guidance.validate_inputs(TINY, jnp.zeros((4, 32, 32, 3), jnp.float32))
+
+
+def test_bad_config_values():
+    with pytest.raises(ValueError, match="top_r"):
+        TINY.replace(guidance={"top_r": 10})
+    with pytest.raises(ValueError, match="strategy"):
+        TINY.replace(guidance={"strategy": "nope"})
+    with pytest.raises(ValueError, match="divisible"):
+        TINY.replace(policy={"horizon": 7})
