@@ -36,6 +36,8 @@ class EpisodeTrace(NamedTuple):
     guided: jax.Array  # (calls,)
     nonfinite: jax.Array  # (calls,)
     in_collision: jax.Array  # (calls,)
+    area_m2: jax.Array  # (calls,) explored area after each call
+    path_length_m: jax.Array  # (calls,)
     start_pose: jax.Array  # (3,) pose at reset
 
 
@@ -51,6 +53,12 @@ def _initial_frames(cfg: Preset, rgb):
 
 def _pose(state):
     return state.info["pose"]
+
+
+def _record(state, wp, info):
+    return (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty, info.chosen,
+            info.guided, info.nonfinite, state.info["in_collision"], state.metrics["area_m2"],
+            state.metrics["path_length_m"])
 
 
 def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
@@ -70,9 +78,7 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
         wp, memory, info = guidance._guided_step(params, cfg, frames, memory, k)
         state = env.step(state, wp)
         frames = _push_frame(frames, state.obs["rgb"])
-        rec = (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty,
-               info.chosen, info.guided, info.nonfinite, state.info["in_collision"])
-        return (state, frames, memory), rec
+        return (state, frames, memory), _record(state, wp, info)
 
     (state, frames, memory), rec = jax.lax.scan(one_call, (state, frames, memory),
                                                 jax.random.split(k_run, num_calls))
@@ -111,8 +117,7 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
         t2 = time.perf_counter()
         policy_s.append(t1 - t0)
         env_s.append(t2 - t1)
-        recs.append((state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty,
-                     info.chosen, info.guided, info.nonfinite, state.info["in_collision"]))
+        recs.append(_record(state, wp, info))
         if record_frames:
             video.append(np.asarray(state.obs["rgb"]))
     stacked = [jnp.stack(x) for x in zip(*recs)]
