@@ -1,0 +1,85 @@
+"""Shared plumbing of the experiment scripts: arguments, sweeps, aggregation, tables."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from vanderer_jax.config import get_preset  # noqa: E402
+from vanderer_jax.sweep import RunSpec, run_sweep  # noqa: E402
+
+TOWNS = ("town01", "town02", "town03", "town04", "town05")
+SEEDS = (0, 1, 2)
+# Policy calls per town (~1 s each): long enough that no town is close to fully explored.
+CALLS = {"town01": 300, "town02": 200, "town03": 400, "town04": 400, "town05": 400}
+LABELS = {
+    "nomad": "NoMaD", "rnd": "DP-RND", "random": "NoMaD*", "greedy": "greedy (w/o guidance)",
+    "vanderer": "VANDERER", "no_frm": "w/o FRM", "no_dp": "w/o DP", "grad": "gradient guidance",
+    "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
+}
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def parser(desc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=desc)
+    p.add_argument("--preset", default="cpu", help="paper | cpu | tiny")
+    p.add_argument("--towns", default=",".join(TOWNS))
+    p.add_argument("--seeds", default=",".join(map(str, SEEDS)))
+    p.add_argument("--calls", type=int, default=None, help="override the per-town policy calls")
+    p.add_argument("--runs", default=None, help="folder of per-run JSONs (default experiments/results/runs_<preset>)")
+    p.add_argument("--weights", default=None, help="weights folder (default: shipped)")
+    p.add_argument("--random-init", action="store_true", help="untrained nets (smoke test only)")
+    p.add_argument("--force", action="store_true", help="redo finished runs")
+    return p
+
+
+def runs_dir(args) -> str:
+    return args.runs or os.path.join(HERE, "results", f"runs_{args.preset}")
+
+
+def sweep(args, methods: list[tuple[str, str | None]]):
+    """Run (method, cost) x towns x seeds, grouped by town so each group has one call count."""
+    towns = args.towns.split(",")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    cfg = get_preset(args.preset)
+    results = []
+    for town in towns:
+        calls = args.calls or CALLS[town]
+        specs = [RunSpec(m, town, s, c) for m, c in methods for s in seeds]
+        results += run_sweep(specs, cfg, runs_dir(args), calls, force=args.force,
+                             weights_dir=args.weights, random_init=args.random_init)
+    return results
+
+
+def label(method: str, cost: str | None) -> str:
+    base = LABELS.get(method, method)
+    return f"{base} [{cost} cost]" if cost else base
+
+
+def group(results, method, cost, town):
+    """The results of one (method, cost override, town), over seeds."""
+    prefix = RunSpec(method, town, 0, cost).run_id[: -len("_s0")]
+    return [r for r in results if r["run_id"].rsplit("_s", 1)[0] == prefix]
+
+
+def mean_std(vals):
+    vals = np.asarray(vals, float)
+    return (float(vals.mean()), float(vals.std())) if len(vals) else (float("nan"), float("nan"))
+
+
+def fmt(ms, digits=0):
+    m, s = ms
+    return f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def write_text(path: str, text: str) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+    print(text)
+    print(f"wrote {path}")

@@ -1,0 +1,64 @@
+"""Gradient guidance vs CEM at equal wall time.
+
+Measures one guided step's latency for CEM (`vanderer`) and for gradient ascent on a smooth
+novelty (`grad`); picks the number of gradient steps whose latency matches CEM's, then runs both
+on the same towns and seeds and reports Area / APL and s per call.
+"""
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+
+from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
+
+
+def step_latency(cfg, repeats=5):
+    from vanderer_jax import guidance, pretrained
+
+    params = pretrained.random_params(cfg, jax.random.key(0))
+    fn = guidance.make_guided_step(cfg)
+    s = cfg.vae.image_size
+    frames = jnp.zeros((cfg.policy.context_frames, s, s, 3), jnp.uint8)
+    mem = guidance.init_memory(params, cfg)
+    mem = mem._replace(valid=jnp.ones_like(mem.valid))
+    jax.block_until_ready(fn(params, frames, mem, jax.random.key(0)))
+    ts = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, frames, mem, jax.random.key(i)))
+        ts.append(time.perf_counter() - t0)
+    return sorted(ts)[len(ts) // 2]
+
+
+if __name__ == "__main__":
+    args = parser(__doc__).parse_args()
+    from vanderer_jax.config import get_preset
+
+    base = get_preset(args.preset)
+    t_cem = step_latency(base.replace(guidance={"strategy": "vanderer"}))
+    best, t_grad = 1, None
+    for steps in (1, 2, 4, 8, 16):
+        t = step_latency(base.replace(guidance={"strategy": "grad", "grad_steps": steps}))
+        if t <= t_cem * 1.1:
+            best, t_grad = steps, t
+    print(f"CEM step {t_cem * 1e3:.1f} ms; grad with {best} steps {t_grad and t_grad * 1e3:.1f} ms")
+    # the sweep uses the preset's grad_steps; pass the matched count through the preset
+    import vanderer_jax.config as C
+
+    orig = C.PRESETS[args.preset]
+    C.PRESETS[args.preset] = lambda: orig().replace(guidance={"grad_steps": best})
+    res = sweep(args, [("vanderer", None), ("grad", None)])
+    lines = [f"CEM step {t_cem * 1e3:.1f} ms, gradient guidance with {best} ascent steps "
+             f"{(t_grad or float('nan')) * 1e3:.1f} ms (equal wall time)", "",
+             "| Method | " + " | ".join(f"{t} Area | {t} APL" for t in args.towns.split(",")) + " |",
+             "|---|" + "---|---|" * len(args.towns.split(","))]
+    for m in ("vanderer", "grad"):
+        cells = []
+        for t in args.towns.split(","):
+            rs = group(res, m, None, t)
+            cells += [fmt(mean_std([r["metrics"]["area_m2"] for r in rs])),
+                      fmt(mean_std([r["metrics"]["apl_m"] for r in rs]), 2)]
+        lines.append(f"| {label(m, None)} | " + " | ".join(cells) + " |")
+    write_text(os.path.join(HERE, "results", f"grad_vs_cem_{args.preset}.md"), "\n".join(lines) + "\n")

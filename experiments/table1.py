@@ -1,0 +1,39 @@
+"""Table I: NoMaD, DP-RND, NoMaD*, VANDERER (default and literal cost) x 5 towns x 3 seeds.
+
+    python experiments/table1.py --preset cpu     # CPU preset
+    python experiments/table1.py --preset paper   # on the GPU
+
+Area (m^2) and APL (m) per town, mean ± std over seeds; PF averaged over towns. Resumable: each
+run is its own JSON in the runs folder; a rerun skips finished runs (`--force` redoes them).
+"""
+
+from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
+import os
+
+METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None), ("vanderer", "paper")]
+ORACLES = [("oracle_wm", None), ("oracle_novelty", None)]
+
+
+def table(results, methods, towns):
+    head = "| Method | Avg PF (%) | " + " | ".join(f"{t} Area | {t} APL" for t in towns) + " |"
+    sep = "|" + "---|" * (2 + 2 * len(towns))
+    lines = [head, sep]
+    for m, c in methods:
+        pf, cells = [], []
+        for t in towns:
+            rs = group(results, m, c, t)
+            pf += [r["metrics"]["pf_percent"] for r in rs]
+            cells.append(fmt(mean_std([r["metrics"]["area_m2"] for r in rs])))
+            cells.append(fmt(mean_std([r["metrics"]["apl_m"] for r in rs]), 2))
+        lines.append(f"| {label(m, c)} | {fmt(mean_std(pf), 3)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    p = parser(__doc__)
+    p.add_argument("--oracles", action="store_true", help="add the two diagnostic oracle rows")
+    args = p.parse_args()
+    methods = METHODS + (ORACLES if args.oracles else [])
+    res = sweep(args, methods)
+    towns = args.towns.split(",")
+    write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"), table(res, methods, towns))
