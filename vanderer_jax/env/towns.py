@@ -119,7 +119,7 @@ def _spec_town01() -> TownSpec:
          (10, 13), (1, 5), (4, 5), (5, 6), (6, 7), (2, 6), (8, 9), (9, 10), (9, 12)]
     return TownSpec("town01", 400.0, n, tuple(Road(a, b) for a, b in e), seed=101,
                     style=Style(height=(5.0, 14.0), width=(10.0, 20.0), depth=(9.0, 16.0),
-                                gap=(2.0, 7.0), skip=0.1),
+                                gap=(2.0, 7.0), rows=2, skip=0.1),
                     tower_node=5)
 
 
@@ -183,8 +183,8 @@ def _spec_town03() -> TownSpec:
     roads.append(Road(idx[(0, 0)], idx[(1, 1)]))  # diagonals
     roads.append(Road(idx[(3, 3)], idx[(4, 4)]))
     return TownSpec("town03", 600.0, tuple(nodes), tuple(roads), seed=303,
-                    style=Style(height=(10.0, 42.0), width=(14.0, 30.0), depth=(12.0, 24.0),
-                                gap=(2.0, 8.0), setback=(0.5, 3.0), roof_block=0.3),
+                    style=Style(height=(10.0, 42.0), width=(14.0, 30.0), depth=(12.0, 22.0),
+                                gap=(1.5, 6.0), setback=(0.5, 2.5), rows=2, roof_block=0.25),
                     tower_node=idx[(3, 3)])
 
 
@@ -208,7 +208,7 @@ def _spec_town04() -> TownSpec:
     roads = tuple(loop) + tuple(Road(a, b) for a, b in inner + links)
     return TownSpec("town04", 500.0, tuple(nodes), roads, seed=404,
                     style=Style(height=(5.0, 13.0), width=(10.0, 18.0), depth=(9.0, 15.0),
-                                gap=(2.0, 6.0), skip=0.15, street_trees=0.012),
+                                gap=(2.0, 6.0), skip=0.15, street_trees=0.008),
                     tower_node=12)
 
 
@@ -226,7 +226,7 @@ def _spec_town05() -> TownSpec:
                 roads.append(Road(k, k + 4, lanes=2))
     return TownSpec("town05", 500.0, nodes, tuple(roads), seed=505, sidewalk=4.0,
                     style=Style(height=(12.0, 36.0), width=(16.0, 32.0), depth=(14.0, 24.0),
-                                gap=(2.0, 6.0), setback=(0.5, 2.0), roof_block=0.35),
+                                gap=(2.0, 6.0), setback=(0.5, 2.0), rows=2, roof_block=0.35),
                     tower_node=9)
 
 
@@ -840,7 +840,7 @@ def _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_ed
     for k, r in enumerate(spec.roads):
         tc = trimmed[k]
         if not r.oneway:
-            poly(tc, C_YELLOW, 0.2)
+            poly(tc, C_YELLOW, 0.15)
         for side in (1.0, -1.0):
             poly(_offset(tc, side * (halfw[k] - 0.4)), C_WHITE, 0.15)
     for i, pl in enumerate(lane_pl):
