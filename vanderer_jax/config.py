@@ -48,9 +48,13 @@ class VAEConfig:
     channels: tuple[int, ...] = (32, 64, 128)  # one entry per stride-2 stage
     kl_weight: float = 1e-6
     scale_factor: float = 1.0  # set from the training set so latents have ~unit variance
+    norm_groups: int = 8  # GroupNorm groups (reduced to a divisor of the channels where needed)
+    recon_loss: str = "mse"  # "mse", "l1" or "mse+l1"
 
     def __post_init__(self):
-        _positive(self, "image_size", "latent_channels", "scale_factor")
+        _positive(self, "image_size", "latent_channels", "scale_factor", "norm_groups")
+        _check(self.recon_loss in ("mse", "l1", "mse+l1"),
+               f"VAEConfig.recon_loss must be 'mse', 'l1' or 'mse+l1', got {self.recon_loss!r}")
         _check(len(self.channels) == 3, "VAEConfig.channels needs 3 entries (8x downsampling)")
         _check(self.image_size % 8 == 0, f"VAEConfig.image_size must divide by 8, got {self.image_size}")
 
@@ -83,10 +87,12 @@ class PolicyConfig:
     # NoMaD's normalisation of per-step deltas / spacing: min/max to [-1, 1]
     action_min: tuple[float, float] = (-2.5, -4.0)
     action_max: tuple[float, float] = (5.0, 4.0)
+    mlp_ratio: float = 4.0  # context transformer feed-forward width / width
+    cond_predict_scale: bool = False  # FiLM scale + bias (True) or bias only (diffusion_policy's default)
 
     def __post_init__(self):
         _positive(self, "context_frames", "horizon", "patch_size", "width", "depth", "heads",
-                  "kernel_size", "n_groups", "num_diffusion_steps", "waypoint_spacing")
+                  "kernel_size", "n_groups", "num_diffusion_steps", "waypoint_spacing", "mlp_ratio")
         down = 2 ** (len(self.down_dims) - 1)
         _check(self.horizon % down == 0,
                f"PolicyConfig.horizon={self.horizon} must be divisible by {down} "
@@ -124,6 +130,7 @@ class NoMaDConfig:
     waypoint_spacing: float = 5.0
     action_min: tuple[float, float] = (-2.5, -4.0)
     action_max: tuple[float, float] = (5.0, 4.0)
+    cond_predict_scale: bool = False  # NoMaD's UNet: FiLM bias only
 
     def __post_init__(self):
         _positive(self, "context_frames", "horizon", "image_size", "encoding_size", "depth", "heads",
@@ -148,10 +155,11 @@ class WorldModelConfig:
     sample_steps: int = 5  # respaced deterministic (DDIM, eta=0) steps at rollout time
     # normalisation of the action fed to the embedding: metres / action_scale, yaw in radians
     action_scale: float = 5.0
+    frequency_embed_dim: int = 256  # sinusoidal size of the t / offset / action embeddings (DiT's 256)
 
     def __post_init__(self):
         _positive(self, "context_frames", "patch_size", "width", "depth", "heads", "max_offset",
-                  "num_train_timesteps", "sample_steps", "action_scale")
+                  "num_train_timesteps", "sample_steps", "action_scale", "frequency_embed_dim")
         _check(self.width % self.heads == 0,
                f"WorldModelConfig.width={self.width} must be divisible by heads={self.heads}")
         _check(self.sample_steps <= self.num_train_timesteps,

@@ -1,0 +1,141 @@
+"""Small building blocks shared by the nets: embeddings, norms, attention, transformer blocks.
+
+All modules take channels-last inputs with any number of leading (batch) axes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+
+def mish(x):
+    """Mish activation x * tanh(softplus(x)) (diffusion_policy's UNet nonlinearity)."""
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def gelu_exact(x):
+    return jax.nn.gelu(x, approximate=False)
+
+
+def gelu_tanh(x):
+    return jax.nn.gelu(x, approximate=True)
+
+
+def safe_groups(channels: int, groups: int) -> int:
+    """The largest group count <= `groups` that divides `channels` (at least 1)."""
+    g = max(1, min(groups, channels))
+    while channels % g:
+        g -= 1
+    return g
+
+
+def group_norm(channels: int, groups: int, spatial_dims: int, name: str | None = None) -> nn.GroupNorm:
+    """GroupNorm over the trailing `spatial_dims` axes and channels, so any leading axes are batch.
+
+    eps = 1e-5 as torch.nn.GroupNorm.
+    """
+    axes = tuple(range(-1 - spatial_dims, 0))
+    return nn.GroupNorm(num_groups=safe_groups(channels, groups), epsilon=1e-5, reduction_axes=axes,
+                        use_fast_variance=False, name=name)
+
+
+def dp_sinusoidal_embedding(x, dim: int):
+    """diffusion_policy's SinusoidalPosEmb: freqs exp(-log(1e4) i / (half - 1)), [sin, cos]."""
+    half = dim // 2
+    scale = math.log(10000.0) / max(half - 1, 1)
+    freqs = jnp.exp(-scale * jnp.arange(half, dtype=jnp.float32))
+    args = jnp.asarray(x, jnp.float32)[..., None] * freqs
+    return jnp.concatenate([jnp.sin(args), jnp.cos(args)], axis=-1)
+
+
+def dit_timestep_embedding(x, dim: int, max_period: float = 10000.0):
+    """DiT's timestep embedding: freqs exp(-log(max_period) i / half), [cos, sin] (zero pad if odd)."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = jnp.asarray(x, jnp.float32)[..., None] * freqs
+    emb = jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+    if dim % 2:
+        emb = jnp.concatenate([emb, jnp.zeros_like(emb[..., :1])], axis=-1)
+    return emb
+
+
+def sincos_1d(length: int, dim: int):
+    """Fixed 1-d sinusoidal position table (length, dim), as in `Attention is all you need`."""
+    pos = jnp.arange(length, dtype=jnp.float32)[:, None]
+    i = jnp.arange(0, dim, 2, dtype=jnp.float32)
+    div = jnp.exp(-math.log(10000.0) * i / dim)
+    table = jnp.zeros((length, dim), jnp.float32)
+    table = table.at[:, 0::2].set(jnp.sin(pos * div))
+    table = table.at[:, 1::2].set(jnp.cos(pos * div)[:, : dim // 2])
+    return table
+
+
+def patchify(x, p: int):
+    """(..., h, w, c) -> (..., (h/p)(w/p), p*p*c), row-major over patches."""
+    *lead, h, w, c = x.shape
+    x = x.reshape(*lead, h // p, p, w // p, p, c)
+    x = jnp.moveaxis(x, -4, -3)  # (..., h/p, w/p, p, p, c)
+    return x.reshape(*lead, (h // p) * (w // p), p * p * c)
+
+
+def unpatchify(x, p: int, h: int, w: int, c: int):
+    """Inverse of `patchify`: (..., (h/p)(w/p), p*p*c) -> (..., h, w, c)."""
+    lead = x.shape[:-2]
+    x = x.reshape(*lead, h // p, w // p, p, p, c)
+    x = jnp.moveaxis(x, -3, -4)  # (..., h/p, p, w/p, p, c)
+    return x.reshape(*lead, h, w, c)
+
+
+def attend(q, k, v, heads: int, mask=None):
+    """Multi-head scaled dot-product attention on already-projected q (..., Lq, W), k, v (..., Lk, W).
+
+    mask: optional boolean (..., Lk), True = attend.
+    """
+    *lead, lq, width = q.shape
+    lk = k.shape[-2]
+    hd = width // heads
+    qh = q.reshape(*lead, lq, heads, hd)
+    kh = k.reshape(*k.shape[:-2], lk, heads, hd)
+    vh = v.reshape(*v.shape[:-2], lk, heads, hd)
+    logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh) / math.sqrt(hd)
+    if mask is not None:
+        logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
+    w = jax.nn.softmax(logits, axis=-1)
+    out = jnp.einsum("...hqk,...khd->...qhd", w, vh)
+    return out.reshape(*lead, lq, width)
+
+
+class SelfAttention(nn.Module):
+    width: int
+    heads: int
+
+    @nn.compact
+    def __call__(self, x, mask=None):
+        qkv = nn.Dense(3 * self.width, name="qkv")(x)
+        q, k, v = jnp.split(qkv, 3, axis=-1)
+        return nn.Dense(self.width, name="out")(attend(q, k, v, self.heads, mask))
+
+
+class PreNormBlock(nn.Module):
+    """Pre-norm transformer encoder block: x + MHA(LN x); x + FF(LN x) (torch norm_first=True)."""
+
+    width: int
+    heads: int
+    ff_dim: int
+
+    @nn.compact
+    def __call__(self, x, mask=None):
+        x = x + SelfAttention(self.width, self.heads, name="attn")(nn.LayerNorm(1e-5, name="ln1")(x), mask)
+        h = nn.LayerNorm(1e-5, name="ln2")(x)
+        h = nn.Dense(self.ff_dim, name="ff1")(h)
+        h = nn.Dense(self.width, name="ff2")(gelu_exact(h))
+        return x + h
+
+
+def count_params(tree) -> int:
+    """Number of scalars in a pytree of arrays or ShapeDtypeStructs."""
+    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
