@@ -1,0 +1,383 @@
+"""Patch matching between latent maps and the visual-curiosity novelty (VCM), as jitted kernels.
+
+A latent map is (h, w, c): h*w patches, each a c-vector, flat index y*w + x. The query `a` is a
+(predicted) latent, `b` a database entry. Nearest neighbours are Euclidean with argmin
+tie-breaking (lowest index wins). Everything has fixed shapes: variable-size match sets are a
+fixed-length index array plus a validity mask, so the kernels jit, vmap and never recompile for
+new values.
+
+Costs (lower = more similar; novelty = min over the database, higher = more novel), see
+DESIGN.md section 1.5 and REFERENCES.md "Does visual novelty track unvisited places?":
+
+- "paper": mean Euclidean distance of the `top_k` most distant mutually matched pairs (the
+  paper's VCM as written; the mean over all matched pairs when fewer than top_k match).
+- "match_fraction": 1 - (number of mutual matches) / (number of query patches).
+- "unmatched_far": every query patch counts, matched ones at their pair distance, unmatched ones
+  at their nearest-neighbour distance; top_k mean of the largest.
+- "aligned_l2": index-aligned per-patch L2 (patch i vs patch i), top_k mean of the largest
+  (the "w/o fast reciprocal matching" ablation).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from vanderer_jax.config import COSTS
+
+# Working-set budgets of one batch of (query, entry) pairs in `novelty` (their P x Q distance
+# matrices): pairs go through `lax.map` in chunks of this size, so that 32 candidates x 256
+# entries of 784 patches (the paper's sizes: 20 GB of distances) fit on a GPU, and on CPU the
+# chunk stays in cache.
+PAIR_BATCH_BYTES = 1 << 30
+CPU_PAIR_BATCH_BYTES = 1 << 20
+
+
+# ---------------------------------------------------------------- boundary checks (outside jit)
+def _check_map(x, name: str) -> None:
+    if jnp.ndim(x) != 3:
+        raise ValueError(f"{name} must be a latent map (h, w, c), got shape {jnp.shape(x)}")
+
+
+def _check_pair(a, b) -> None:
+    _check_map(a, "a")
+    _check_map(b, "b")
+    if a.shape != b.shape:
+        raise ValueError(f"a and b must have one shape (h, w, c), got {a.shape} and {b.shape}")
+
+
+def _check_stride(stride, max_iter=10, shape=None) -> None:
+    if not (isinstance(stride, (int, np.integer)) and stride >= 1):
+        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
+    if shape is not None and stride // 2 >= min(shape[0], shape[1]):
+        raise ValueError(f"stride {stride} leaves no seed on a {shape[0]}x{shape[1]} map "
+                         f"(seeds start at stride // 2 = {stride // 2})")
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+
+
+def _check_top_k(top_k, num_patches: int) -> None:
+    if not (isinstance(top_k, (int, np.integer)) and 1 <= top_k <= num_patches):
+        raise ValueError(f"top_k must be an int in [1, {num_patches}] (the number of patches), got {top_k!r}")
+
+
+def _check_cost(cost) -> None:
+    if cost not in COSTS:
+        raise ValueError(f"cost must be one of {COSTS}, got {cost!r}")
+
+
+# ---------------------------------------------------------------- distances and neighbours
+def pairwise_sq_dists(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Squared Euclidean distances (..., P, Q) of (..., P, C) and (..., Q, C) in matmul form
+    ||a||^2 + ||b||^2 - 2 a.b (one GEMM instead of a P x Q x C difference tensor), clamped at 0
+    against cancellation. Full-precision matmul: TF32 on GPUs would flip nearest neighbours."""
+    if jnp.ndim(a) < 2 or jnp.ndim(b) < 2 or a.shape[-1] != b.shape[-1]:
+        raise ValueError(f"a (..., P, C) and b (..., Q, C) need one C, got {jnp.shape(a)} and {jnp.shape(b)}")
+    aa = jnp.sum(a * a, axis=-1)[..., :, None]
+    bb = jnp.sum(b * b, axis=-1)[..., None, :]
+    ab = jnp.einsum("...pc,...qc->...pq", a, b, precision=lax.Precision.HIGHEST)
+    return jnp.maximum(aa + bb - 2.0 * ab, 0.0)
+
+
+# Up to this many channels, `_nn` builds the distance matrix from per-channel differences: one
+# fused elementwise pass, as fast as the GEMM on CPU for c = 4 (measured), and exact (identical
+# patches are at distance 0, no cancellation). Wider features use the matmul form.
+DIRECT_MAX_CHANNELS = 16
+
+
+def _sq_dists_nn(a: jax.Array, b: jax.Array) -> jax.Array:
+    C = a.shape[-1]
+    if C > DIRECT_MAX_CHANNELS:
+        return pairwise_sq_dists(a, b)
+    d = jnp.square(a[:, None, 0] - b[None, :, 0])
+    for c in range(1, C):  # unrolled over the few channels: XLA fuses it into one pass
+        d = d + jnp.square(a[:, None, c] - b[None, :, c])
+    return d
+
+
+def _flat(x: jax.Array) -> jax.Array:
+    return x.reshape(-1, x.shape[-1])
+
+
+def _first_argmin(d: jax.Array, axis: int) -> jax.Array:
+    """argmin with lowest-index tie-breaking, as two plain min-reductions (the minimum, then the
+    smallest index attaining it): XLA vectorises these, while its argmin (a variadic
+    reduction) runs ~3x slower on CPU. `d` must be materialised (see `_nn`) so that both passes
+    see bitwise the same values."""
+    n = d.shape[axis]
+    m = jnp.min(d, axis=axis, keepdims=True)
+    idx = jnp.arange(n, dtype=jnp.float32).reshape((n, 1) if axis == 0 else (n,))  # exact below 2**24
+    return jnp.min(jnp.where(d == m, idx, float(n)), axis=axis).astype(jnp.int32)
+
+
+def _nn(a: jax.Array, b: jax.Array, both: bool = True):
+    """Nearest neighbours both ways from one distance matrix: (nn_ab (P,), nn_ba (Q,) or None)."""
+    # the barrier keeps XLA from re-deriving d inside each reduction: the "d == min" test needs
+    # the very values the min was taken over
+    d = lax.optimization_barrier(_sq_dists_nn(a, b))
+    nn_ab = _first_argmin(d, 1)
+    nn_ba = _first_argmin(d, 0) if both else None
+    return nn_ab, nn_ba
+
+
+def _seeds(h: int, w: int, stride: int) -> np.ndarray:
+    """MASt3R's seed grid: rows/cols stride//2, stride//2 + stride, ...; flat y*w + x, ascending."""
+    ys = np.arange(stride // 2, h, stride)
+    xs = np.arange(stride // 2, w, stride)
+    return (ys[:, None] * w + xs[None, :]).reshape(-1).astype(np.int32)
+
+
+def _hop(nn_ab: jax.Array, nn_ba: jax.Array, seeds: np.ndarray, max_iter: int):
+    """A->B->A nearest-neighbour hops from every seed at once (fixed shape, masked updates) until
+    no seed moves or after max_iter rounds. Returns (xy1, xy2, converged), each (S,)."""
+    xy1 = jnp.asarray(seeds)
+    xy2 = jnp.full_like(xy1, -1)
+    notyet = jnp.ones(xy1.shape, bool)
+
+    def cond(c):
+        _, _, notyet, it = c
+        return jnp.any(notyet) & (it < max_iter)
+
+    def body(c):
+        xy1, xy2, notyet, it = c
+        new2 = jnp.where(notyet, nn_ab[xy1], xy2)
+        notyet = notyet & (new2 != xy2)  # A->B image unchanged: converged
+        new1 = jnp.where(notyet, nn_ba[new2], xy1)
+        notyet = notyet & (new1 != xy1)  # B->A image back at the start: converged
+        return new1, new2, notyet, it + 1
+
+    xy1, xy2, notyet, _ = lax.while_loop(cond, body, (xy1, xy2, notyet, jnp.int32(0)))
+    return xy1, xy2, ~notyet
+
+
+def _dedup_sorted(xy1, xy2, keep, num_a: int):
+    """Unique kept pairs sorted by xy1 (a mutual pair is fixed by xy1), invalid slots last (-1)."""
+    key = jnp.where(keep, xy1, num_a)
+    key, xy2 = lax.sort((key, xy2), num_keys=1)
+    dup = jnp.concatenate([jnp.zeros((1,), bool), key[1:] == key[:-1]])
+    key = jnp.where(dup, num_a, key)
+    key, xy2 = lax.sort((key, xy2), num_keys=1)
+    valid = key < num_a
+    return jnp.where(valid, key, -1), jnp.where(valid, xy2, -1), valid
+
+
+def mutual_nn(a: jax.Array, b: jax.Array):
+    """All mutual nearest-neighbour pairs of maps a, b (h, w, c), directly from one distance
+    matrix: (nn_ab (P,), matched (P,) bool); patch i of a is matched to nn_ab[i] where matched[i].
+    This is exactly the stride-1 result of `reciprocal_nn`, without hopping."""
+    _check_pair(a, b)
+    return _mutual_nn(a, b)
+
+
+@jax.jit
+def _mutual_nn(a, b):
+    nn_ab, nn_ba = _nn(_flat(a), _flat(b))
+    return nn_ab, nn_ba[nn_ab] == jnp.arange(nn_ab.shape[0], dtype=jnp.int32)
+
+
+@partial(jax.jit, static_argnames=("stride", "max_iter"))
+def _reciprocal_nn(a, b, stride: int, max_iter: int):
+    h, w, _ = a.shape
+    nn_ab, nn_ba = _nn(_flat(a), _flat(b))
+    xy1, xy2, conv = _hop(nn_ab, nn_ba, _seeds(h, w, stride), max_iter)
+    return _dedup_sorted(xy1, xy2, conv, h * w)
+
+
+def reciprocal_nn(a: jax.Array, b: jax.Array, stride: int = 1, max_iter: int = 10):
+    """MASt3R's fast reciprocal nearest neighbours between maps a, b (h, w, c).
+
+    Seeds on the stride grid of a hop a->b->a until they stop moving (at most max_iter rounds);
+    converged seeds are mutual nearest neighbours. Returns (idx_a, idx_b, valid), each of length
+    = number of seeds: unique pairs sorted by idx_a first, then invalid slots (index -1). With
+    stride 1 this is the set of all mutual nearest-neighbour pairs.
+    """
+    _check_pair(a, b)
+    _check_stride(stride, max_iter, shape=a.shape)
+    return _reciprocal_nn(a, b, int(stride), int(max_iter))
+
+
+# ---------------------------------------------------------------- per-pair costs
+def _nn_dist(a, b, nn_ab):
+    return jnp.sqrt(jnp.sum(jnp.square(a - b[nn_ab]), axis=-1))
+
+
+def _query_matches(a, b, stride: int, max_iter: int = 10):
+    """(matched (P,) bool, nn_d (P,)) for maps (h, w, c): which query patches of a have a
+    reciprocal match in b (the direct mutual test for stride 1, the hop loop otherwise), and each
+    query patch's Euclidean distance to its nearest neighbour in b, which is its pair distance
+    when matched (a converged pair is mutual)."""
+    h, w, _ = a.shape
+    af, bf = _flat(a), _flat(b)
+    nn_ab, nn_ba = _nn(af, bf)
+    P = h * w
+    if stride == 1:
+        matched = nn_ba[nn_ab] == jnp.arange(P, dtype=jnp.int32)
+    else:
+        xy1, _, conv = _hop(nn_ab, nn_ba, _seeds(h, w, stride), max_iter)
+        matched = jnp.zeros((P,), bool).at[xy1].max(conv)
+    return matched, _nn_dist(af, bf, nn_ab)
+
+
+def _top_k_mean(values, mask, k: int):
+    """Mean of the k largest values where mask (of all of them when fewer than k); 0 if none."""
+    top, _ = lax.top_k(jnp.where(mask, values, -jnp.inf), k)
+    n = jnp.minimum(jnp.sum(mask), k)
+    return jnp.sum(jnp.where(jnp.arange(k) < n, top, 0.0)) / jnp.maximum(n, 1).astype(values.dtype)
+
+
+def _paper_from(matched, nn_d, k: int):
+    # no pair matched (possible only for stride > 1: with stride 1 the globally closest pair is
+    # always mutual): every query patch at its NN distance, i.e. the "unmatched_far" value, so
+    # that a map with nothing in common is not scored as close
+    everything = jnp.ones_like(matched)
+    return jnp.where(jnp.any(matched), _top_k_mean(nn_d, matched, k), _top_k_mean(nn_d, everything, k))
+
+
+def _finite_or_nan(cost, a, b):
+    """A non-finite input gives a NaN cost, whatever the matching made of it, so the guided
+    step's non-finite check sees a broken prediction (a count of matches would hide it)."""
+    ok = jnp.all(jnp.isfinite(a)) & jnp.all(jnp.isfinite(b))
+    return jnp.where(ok, cost, jnp.nan).astype(a.dtype)
+
+
+def _paper(a, b, top_k: int, stride: int):
+    matched, d = _query_matches(a, b, stride)
+    return _finite_or_nan(_paper_from(matched, d, top_k), a, b)
+
+
+def _match_fraction(a, b, top_k: int, stride: int):
+    del top_k
+    matched, _ = _query_matches(a, b, stride)
+    return _finite_or_nan(1.0 - jnp.sum(matched) / matched.shape[0], a, b)
+
+
+def _unmatched_far(a, b, top_k: int, stride: int):
+    # matched patches at their pair distance, unmatched ones at their NN distance: a matched
+    # pair's distance *is* the query's NN distance, so no matching is needed (stride is moot)
+    del stride
+    af, bf = _flat(a), _flat(b)
+    nn_ab, _ = _nn(af, bf, both=False)
+    d = _nn_dist(af, bf, nn_ab)
+    return _finite_or_nan(_top_k_mean(d, jnp.ones(d.shape, bool), top_k), a, b)
+
+
+def _aligned_l2(a, b, top_k: int, stride: int):
+    del stride
+    d = jnp.sqrt(jnp.sum(jnp.square(_flat(a) - _flat(b)), axis=-1))
+    return _finite_or_nan(_top_k_mean(d, jnp.ones(d.shape, bool), top_k), a, b)
+
+
+_PAIR_COSTS = {"paper": _paper, "match_fraction": _match_fraction,
+               "unmatched_far": _unmatched_far, "aligned_l2": _aligned_l2}
+
+
+def _public(cost: str, doc: str):
+    f = jax.jit(_PAIR_COSTS[cost], static_argnames=("top_k", "stride"))
+
+    def pair_cost(a: jax.Array, b: jax.Array, top_k: int, stride: int = 1) -> jax.Array:
+        _check_pair(a, b)
+        _check_top_k(top_k, a.shape[0] * a.shape[1])
+        _check_stride(stride, shape=a.shape)
+        return f(a, b, top_k=int(top_k), stride=int(stride))
+
+    pair_cost.__name__ = pair_cost.__qualname__ = {"paper": "patch_distance"}.get(cost, f"{cost}_distance")
+    pair_cost.__doc__ = doc + """
+
+    a, b: latent maps (h, w, c), a the query; top_k in [1, h*w]; stride: seed grid of the
+    reciprocal matching (1 = every patch, exact mutual-NN set). Returns a float scalar, NaN if
+    an input is non-finite. Plain jnp: jit- and vmap-able (top_k and stride static)."""
+    return pair_cost
+
+
+patch_distance = _public("paper", """The paper's VCM cost D(a, b): mean Euclidean distance of the
+    top_k most distant mutually matched pairs (the mean over all matched pairs when fewer than
+    top_k match). If no pair matches (possible only with stride > 1; with stride 1 the globally
+    closest pair is always mutual) it is the top_k mean of all query patches' NN distances, the
+    "unmatched_far" value.""")
+match_fraction_distance = _public("match_fraction", """1 - (mutual matches) / (query patches), in
+    [0, 1]; top_k is unused. With stride s > 1 at most one match per seed is found, so the
+    fraction is at most (seeds) / (h w).""")
+unmatched_far_distance = _public("unmatched_far", """Top_k mean of the largest per-query-patch
+    distances, matched patches at their pair distance, unmatched ones at their nearest-neighbour
+    distance. A reciprocal pair's distance is its query's NN distance, so this is the top_k mean
+    of NN distances, computed without matching (stride has no effect).""")
+aligned_l2_distance = _public("aligned_l2", """Index-aligned per-patch L2 (patch i of a against
+    patch i of b), top_k mean of the largest: the "w/o fast reciprocal matching" ablation.""")
+
+_PUBLIC_COSTS = {"paper": patch_distance, "match_fraction": match_fraction_distance,
+                 "unmatched_far": unmatched_far_distance, "aligned_l2": aligned_l2_distance}
+
+
+def pair_cost_fn(cost: str) -> Callable[..., jax.Array]:
+    """The per-pair cost `f(a, b, top_k, stride=1) -> scalar` named `cost` (one of config.COSTS)."""
+    _check_cost(cost)
+    return _PUBLIC_COSTS[cost]
+
+
+# ---------------------------------------------------------------- novelty against a database
+def default_pair_batch(cost: str, h: int, w: int, c: int, backend: str | None = None) -> int:
+    """How many (query, entry) pairs `novelty` processes at once by default: on CPU, as many
+    distance matrices as fit in ~1 MiB (they stay in cache: measured 2-3x faster per pair than
+    one big batch); on accelerators, as many as fit in PAIR_BATCH_BYTES."""
+    backend = backend or jax.default_backend()
+    per_pair = 4 * (h * w * c if cost == "aligned_l2" else (h * w) ** 2)
+    budget = CPU_PAIR_BATCH_BYTES if backend == "cpu" else PAIR_BATCH_BYTES
+    return max(1, budget // per_pair)
+
+
+@partial(jax.jit, static_argnames=("top_k", "cost", "stride", "pair_batch"))
+def _novelty(pred, database, valid, top_k: int, cost: str, stride: int, pair_batch: int):
+    lead = pred.shape[:-3]
+    M = database.shape[0]
+    q = pred.reshape((-1,) + pred.shape[-3:])
+    N = q.shape[0]
+    f = _PAIR_COSTS[cost]
+
+    def one(idx):  # pair idx = candidate * M + entry
+        return f(q[idx // M], database[idx % M], top_k, stride)
+
+    pairs = jnp.arange(N * M, dtype=jnp.int32)
+    if pair_batch >= N * M:
+        costs = jax.vmap(one)(pairs)
+    else:
+        costs = lax.map(one, pairs, batch_size=pair_batch)
+    costs = jnp.where(valid[None, :], costs.reshape(N, M), jnp.inf)
+    return jnp.min(costs, axis=1).reshape(lead)
+
+
+def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
+            cost: str = "paper", stride: int = 1, pair_batch: int | None = None) -> jax.Array:
+    """Novelty n(pred) = min over valid database entries of the pair cost D(pred, entry).
+
+    pred (..., h, w, c) with any leading candidate axes; database (M, h, w, c); valid (M,) bool.
+    Returns shape pred.shape[:-3]: +inf where no entry is valid, NaN where pred (or a valid
+    entry) is non-finite. All candidate x entry pairs are one vmapped computation, taken
+    `pair_batch` pairs at a time (`lax.map`; default `default_pair_batch`) to bound memory.
+    Jitted (top_k, cost, stride, pair_batch static); callable inside an outer jit.
+    """
+    _check_cost(cost)
+    if jnp.ndim(pred) < 3:
+        raise ValueError(f"pred must be (..., h, w, c), got shape {jnp.shape(pred)}")
+    if jnp.ndim(database) != 4 or database.shape[1:] != pred.shape[-3:]:
+        raise ValueError(f"database must be (M, {', '.join(map(str, pred.shape[-3:]))}) to match pred "
+                         f"{pred.shape}, got {jnp.shape(database)}")
+    M = database.shape[0]
+    if M < 1:
+        raise ValueError("database needs at least one entry (mark unused slots invalid instead)")
+    if jnp.shape(valid) != (M,) or jnp.result_type(valid) != jnp.bool_:
+        raise ValueError(f"valid must be a ({M},) bool mask over database entries, got "
+                         f"shape {jnp.shape(valid)} dtype {jnp.result_type(valid)}")
+    h, w, c = database.shape[1:]
+    _check_top_k(top_k, h * w)
+    _check_stride(stride, shape=(h, w))
+    n_pairs = max(1, int(np.prod(pred.shape[:-3], dtype=np.int64)) * M)
+    if pair_batch is None:
+        pair_batch = default_pair_batch(cost, h, w, c)
+    elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
+        raise ValueError(f"pair_batch must be an int >= 1 or None, got {pair_batch!r}")
+    return _novelty(pred, database, valid, int(top_k), cost, int(stride), int(min(pair_batch, n_pairs)))
