@@ -95,7 +95,7 @@ def run(args) -> int:
         weights_note = "random-init"
     else:
         params, cfg, manifests = pretrained.load_params(cfg, method, town=args.town, weights_dir=args.weights)
-        weights_note = {k: v.get("hash", "?") for k, v in manifests.items()}
+        weights_note = {k: v.get("sha256", "?")[:16] for k, v in manifests.items()}
     env = make_env(args.town, cfg.env)
     key = jax.random.key(args.seed)
     t0 = time.perf_counter()

@@ -66,7 +66,8 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
         return params
 
     vae = get("vae", templates.vae, None, False)
-    scale = manifests["vae"].get("scale_factor")
+    m = manifests["vae"]
+    scale = m.get("scale_factor") or (m.get("config") or {}).get("scale_factor")
     if scale:
         cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, scale_factor=float(scale)))
     need = NEEDS[strategy]

@@ -110,7 +110,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             params, hashes = pretrained.random_params(cfg, jax.random.key(0)), "random-init"
         else:
             params, cfg, manifests = pretrained.load_params(cfg, method, town=town, weights_dir=weights_dir)
-            hashes = {k: v.get("hash", "?") for k, v in manifests.items()}
+            hashes = {k: v.get("sha256", "?")[:16] for k, v in manifests.items()}
         env = make_env(town, cfg.env)
         bar.set_postfix_str(f"{method}{'/' + cost if cost else ''} {town} seeds={seeds}")
         metrics, trace, wall = run_group(params, cfg, env, seeds, num_calls)
