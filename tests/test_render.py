@@ -44,7 +44,7 @@ def test_matches_mjx_ray(town, world):
 
     @jax.jit
     def mjx_rays(pnt, vecs):
-        return jax.vmap(lambda v: mjx.ray(mx, d, pnt, v, bodyexclude=car_body))(vecs)
+        return jax.vmap(lambda v: mjx.ray(mx, d, pnt, v, geomgroup=mjcf.RAY_GEOMGROUP, bodyexclude=car_body))(vecs)
 
     ours = jax.jit(lambda p, y: render.render_depth_ids(world, p, y, CFG, cull=False))
     rays_cam = render.camera_rays(CFG)
@@ -116,7 +116,7 @@ def test_jit_vmap_dtype_shape(world, town):
     f = jax.jit(jax.vmap(lambda q: render.render_pose(world, q, CFG)))
     imgs = f(poses)
     assert imgs.shape == (2, 32, 32, 3) and imgs.dtype == jnp.uint8
-    one = render.render_pose(world, poses[1], CFG)
+    one = jax.jit(lambda q: render.render_pose(world, q, CFG))(poses[1])
     np.testing.assert_array_equal(np.asarray(imgs[1]), np.asarray(one))
     cams, yaws = jax.vmap(lambda q: render.camera_from_pose(q, CFG))(poses)
     dep, ids = jax.jit(jax.vmap(lambda c, y: render.render_depth_ids(world, c, y, CFG)))(cams, yaws)

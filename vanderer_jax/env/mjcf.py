@@ -3,9 +3,23 @@
 Geom ids are the same in every town (one jit compile serves all of them):
 
 - ``GROUND_GEOM = 0``: the ground plane z = 0 (infinite, no collisions);
-- ``BOX_GEOM_OFFSET + i`` for i < ``MAX_BOXES``: static box i of ``town.boxes``; slots beyond the
-  town's own boxes hold dummy boxes 100 m under the ground that collide with nothing;
-- ``CAR_GEOM = MAX_GEOMS - 1``: the car's box.
+- ``BOX_GEOM_OFFSET + i`` for i < ``MAX_BOXES``: static box i of ``town.boxes`` (geom group 0,
+  visual only: these are what `render` and ``mjx.ray`` see); slots beyond the town's own boxes
+  hold dummy boxes 100 m under the ground;
+- ``COLLIDER_GEOM_OFFSET + j`` for j < ``MAX_COLLIDERS``: collision proxy j of
+  ``town.collision_boxes`` (geom group 3, invisible, contype=0 conaffinity=1; padding slots
+  collide with nothing). A proxy has its box's footprint and spans z in [-1, 3] m; long sidewalk
+  slabs are split into <= 16 m pieces. Why: MJX's broadphase (``max_geom_pairs``) keeps the pairs
+  whose bounding spheres are nearest, and a 100 m slab or a 40 m tower has a bounding sphere that
+  is "near" everything, which crowded out the building actually hit (measured: the car drove
+  1.3 m into a building). Proxies taller than the car also make every box-box contact normal
+  horizontal (a 0.15 m curb overlapping the car's bottom could otherwise push along z);
+- ``CAR_GEOM = MAX_GEOMS - 1``: the car, "car_geom" (group 1): a horizontal capsule along the car's
+  x axis, 4.2 m long, radius 0.9 m (footprint: a 4.2 x 1.8 m stadium inside CAR_HALF's box).
+  Not a box: MJX's box-box test catches the corner of a (slightly yawed) box car on the seam
+  between two proxies of one curb and stops a car that slides along it, where MuJoCo C slides on
+  (measured: 5.7 m apart after 3 s). With the capsule, 24 random crash drives per town agree
+  with MuJoCo C to <= 0.17 m.
 
 The car is a body "car" at height ``CAR_Z`` whose frame is never rotated; joints, in this order:
 slide "car_x" (world x), slide "car_y" (world y), hinge "car_yaw" (about z), so ``qpos = [x, y,
@@ -13,7 +27,8 @@ yaw]`` is the car's pose in the world. Three velocity actuators "act_vx", "act_v
 WORLD-frame velocities (m/s, m/s) and the yaw rate (rad/s) as controls (each step removes 80 %
 of the velocity error; integrator Euler, see `_TRACK`). Gravity is off and z is
 fixed (a planar car). Static collidable boxes have contype=0 conaffinity=1, the car contype=1
-conaffinity=0, so only car-world pairs are ever tested. Camera "ego" rides on the car
+conaffinity=0, so only car-proxy pairs are ever tested. Ray casts that should match the renderer
+use ``geomgroup=RAY_GEOMGROUP`` (group 0 only). Camera "ego" rides on the car
 ``CAMERA_FORWARD`` m ahead of its centre at ``cfg.camera_height`` above the ground, looking along
 the car's heading (+x at yaw), fovy = ``cfg.fov_deg``.
 """
@@ -25,13 +40,18 @@ import numpy as np
 from vanderer_jax.config import EnvConfig
 from vanderer_jax.env import towns as _towns
 
-MAX_BOXES = _towns.MAX_TOWN_BOXES  # static box slots in every model
+MAX_BOXES = _towns.MAX_TOWN_BOXES  # static (visual) box slots in every model
+MAX_COLLIDERS = _towns.MAX_COLLIDERS  # collision-proxy slots in every model
 GROUND_GEOM = 0
 BOX_GEOM_OFFSET = 1
-MAX_GEOMS = MAX_BOXES + 2  # ground + boxes + car: model.ngeom of every town
+COLLIDER_GEOM_OFFSET = BOX_GEOM_OFFSET + MAX_BOXES
+MAX_GEOMS = 1 + MAX_BOXES + MAX_COLLIDERS + 1  # ground + boxes + proxies + car: ngeom of every town
 CAR_GEOM = MAX_GEOMS - 1
+RAY_GEOMGROUP = (1, 0, 0, 0, 0, 0)  # mjx.ray / mj_ray mask: ground and boxes, not car or proxies
+MAX_GEOM_PAIRS = 8  # MJX broadphase: narrowphase runs on the 8 nearest car-proxy pairs
 
-CAR_HALF = (2.1, 0.9, 0.75)  # 4.2 x 1.8 x 1.5 m
+CAR_HALF = (2.1, 0.9, 0.75)  # 4.2 x 1.8 x 1.5 m: the car's bounding box
+CAR_RADIUS = CAR_HALF[1]  # the collision geom is a capsule along x: a 4.2 x 1.8 m stadium footprint
 CAR_Z = CAR_HALF[2]  # the car body's (fixed) height: its box stands on the ground
 CAR_MASS = 1200.0
 CAMERA_FORWARD = 1.0  # metres ahead of the car's centre
@@ -45,12 +65,15 @@ TIMESTEP = 0.05
 # ~4 cm at 5 m/s and rests in contact.
 _TRACK = 0.8
 KV_LINEAR = _TRACK * CAR_MASS / TIMESTEP
-_IZZ = CAR_MASS * ((2 * CAR_HALF[0]) ** 2 + (2 * CAR_HALF[1]) ** 2) / 12.0
+# inertia of a solid 4.2 x 1.8 x 1.5 m box of CAR_MASS (given explicitly, not from the capsule)
+_INERTIA = tuple(CAR_MASS * (a * a + b * b) / 3.0 for a, b in
+                 ((CAR_HALF[1], CAR_HALF[2]), (CAR_HALF[0], CAR_HALF[2]), (CAR_HALF[0], CAR_HALF[1])))
+_IZZ = _INERTIA[2]
 KV_YAW = _TRACK * _IZZ / TIMESTEP
 
 
 def _f(x: float) -> str:
-    return f"{float(x):.6g}"
+    return f"{float(x):.9g}"  # float32 round-trips exactly
 
 
 def padded_boxes(town: _towns.Town):
@@ -75,18 +98,31 @@ def padded_boxes(town: _towns.Town):
     return boxes, rgb, pattern, collidable, valid
 
 
+def padded_colliders(town: _towns.Town) -> np.ndarray:
+    """The town's collision proxies (MAX_COLLIDERS, 7), padded with tiny boxes at z = PAD_Z."""
+    C = len(town.collision_boxes)
+    if C > MAX_COLLIDERS:
+        raise ValueError(f"{town.name} has {C} collision proxies, more than MAX_COLLIDERS={MAX_COLLIDERS}")
+    out = np.zeros((MAX_COLLIDERS, 7), np.float32)
+    out[:, 2] = PAD_Z
+    out[:, 3:6] = 0.05
+    out[:C] = town.collision_boxes
+    return out
+
+
 def build_mjcf(town: _towns.Town, cfg: EnvConfig | None = None) -> str:
     """The MJCF (XML string) of `town` with the car; see the module docstring for the layout."""
     if not isinstance(town, _towns.Town):
         raise ValueError(f"build_mjcf expects a towns.Town, got {type(town).__name__}")
     cfg = cfg or EnvConfig()
-    boxes, rgb, _, collidable, _ = padded_boxes(town)
+    boxes, rgb, _, _, _ = padded_boxes(town)
+    coll = padded_colliders(town)
     lines = [
         f'<mujoco model="vanderer_{town.name}">',
         '  <compiler angle="radian" autolimits="true"/>',
         f'  <option timestep="{_f(cfg.sim_dt)}" integrator="Euler" gravity="0 0 0"/>',
         '  <size memory="8M"/>',
-        '  <custom><numeric name="max_geom_pairs" data="4"/></custom>',
+        f'  <custom><numeric name="max_geom_pairs" data="{MAX_GEOM_PAIRS}"/></custom>',
         '  <asset><material name="town" rgba="1 1 1 1"/></asset>',
         # stiff, non-bouncy contacts: a wall stops the car within a few centimetres
         f'  <default><geom solref="{_f(2 * cfg.sim_dt)} 1" solimp="0.99 0.999 0.001"/></default>',
@@ -96,22 +132,31 @@ def build_mjcf(town: _towns.Town, cfg: EnvConfig | None = None) -> str:
     ]
     for i in range(MAX_BOXES):
         b = boxes[i]
-        con = 1 if collidable[i] else 0
         r, g, bl = rgb[i]
         lines.append(
             f'    <geom type="box" pos="{_f(b[0])} {_f(b[1])} {_f(b[2])}" size="{_f(b[3])} {_f(b[4])} {_f(b[5])}"'
-            f' euler="0 0 {_f(b[6])}" rgba="{_f(r)} {_f(g)} {_f(bl)} 1" material="town"'
-            f' contype="0" conaffinity="{con}" condim="1"/>'
+            f' euler="0 0 {_f(b[6])}" rgba="{_f(r)} {_f(g)} {_f(bl)} 1" material="town" group="0"'
+            ' contype="0" conaffinity="0"/>'
+        )
+    nc = len(town.collision_boxes)
+    for j in range(MAX_COLLIDERS):
+        b = coll[j]
+        lines.append(
+            f'    <geom type="box" pos="{_f(b[0])} {_f(b[1])} {_f(b[2])}" size="{_f(b[3])} {_f(b[4])} {_f(b[5])}"'
+            f' euler="0 0 {_f(b[6])}" rgba="1 0 1 0" group="3"'
+            f' contype="0" conaffinity="{1 if j < nc else 0}" condim="1"/>'
         )
     cam_z = cfg.camera_height - CAR_Z
     hx, hy, hz = CAR_HALF
     lines += [
         f'    <body name="car" pos="0 0 {_f(CAR_Z)}">',
+        f'      <inertial pos="0 0 0" mass="{_f(CAR_MASS)}" diaginertia="{" ".join(_f(v) for v in _INERTIA)}"/>',
         '      <joint name="car_x" type="slide" axis="1 0 0"/>',
         '      <joint name="car_y" type="slide" axis="0 1 0"/>',
         '      <joint name="car_yaw" type="hinge" axis="0 0 1"/>',
-        f'      <geom name="car_geom" type="box" size="{_f(hx)} {_f(hy)} {_f(hz)}" mass="{_f(CAR_MASS)}"'
-        ' rgba="0.8 0.1 0.1 1" material="town" contype="1" conaffinity="0" condim="1"/>',
+        f'      <geom name="car_geom" type="capsule" fromto="{_f(-(hx - CAR_RADIUS))} 0 0 {_f(hx - CAR_RADIUS)} 0 0"'
+        f' size="{_f(CAR_RADIUS)}"'
+        ' rgba="0.8 0.1 0.1 1" material="town" group="1" contype="1" conaffinity="0" condim="1"/>',
         f'      <camera name="ego" pos="{_f(CAMERA_FORWARD)} 0 {_f(cam_z)}" xyaxes="0 -1 0 0 0 1"'
         f' fovy="{_f(cfg.fov_deg)}"/>',
         '    </body>',

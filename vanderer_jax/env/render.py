@@ -275,7 +275,7 @@ def render_rgb(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool = True
 
     col = jnp.where(is_box[:, None], col_box, col_g)
     f = jnp.clip(tf / cfg.fog_distance, 0.0, 1.0)
-    f = (f * f * (3.0 - 2.0 * f))[:, None]
+    f = (f * f)[:, None]  # quadratic: clear up to ~40 m, sky-coloured at fog_distance
     col = col * (1 - f) + FOG_RGB * f
     col = jnp.where(jnp.isfinite(t)[:, None], col, sky)
     img = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)

@@ -33,6 +33,9 @@ import numpy as np
 TOWN_NAMES = ("town01", "town02", "town03", "town04", "town05")
 
 MAX_TOWN_BOXES = 600  # hard cap per town (mjcf pads every town to this many static boxes)
+MAX_COLLIDERS = 1024  # hard cap of collision proxies per town (see Town.collision_boxes)
+COLLIDER_CHUNK = 16.0  # long slabs are split into proxies at most this long (MJX broadphase)
+COLLIDER_Z = (-1.0, 3.0)  # proxies span this height: taller than the car, so contacts are lateral
 GROUND_RES = 0.25  # metres per ground-raster pixel
 CURB_HEIGHT = 0.15
 CAR_LENGTH, CAR_WIDTH = 4.2, 1.8
@@ -250,6 +253,11 @@ class Town:
     box_pattern: np.ndarray  # int32 (B,), PATTERN_*
     box_collidable: np.ndarray  # bool (B,)
     box_kind: np.ndarray  # int32 (B,), KIND_*
+    # What the car collides with: one low-profile proxy per collidable box (long sidewalk slabs
+    # split into pieces <= COLLIDER_CHUNK m), same footprint, spanning z in COLLIDER_Z. MJX's
+    # broadphase keeps the pairs nearest by bounding sphere; compact proxies keep that honest.
+    collision_boxes: np.ndarray  # float32 (C, 7)
+    collision_source: np.ndarray  # int32 (C,) index of the visual box each proxy stands for
     nodes: np.ndarray  # float32 (J, 2) junction positions
     edges: np.ndarray  # int32 (E, 2) undirected roads
     edge_length: np.ndarray  # float32 (E,) length of the road's centre line (node to node)
@@ -412,7 +420,7 @@ def car_collides(town: Town, x: float, y: float, yaw: float, margin: float = 0.3
     """Does the car's footprint at (x, y, yaw), grown by `margin`, overlap a collidable box?"""
     car = np.array([[x, y, 0.75, CAR_LENGTH / 2 + margin, CAR_WIDTH / 2 + margin, 0.75, yaw]])
     cc = box_corners_2d(car)[0]
-    col = town.boxes[town.box_collidable]
+    col = town.collision_boxes
     if len(col) == 0:
         return False
     near = np.linalg.norm(col[:, :2] - [x, y], axis=1) < np.hypot(col[:, 3], col[:, 4]) + 4.0
@@ -522,19 +530,24 @@ def build_town(spec: TownSpec) -> Town:
     for k, r in enumerate(spec.roads):
         for v in (r.a, r.b):
             rad[v] = max(rad[v], halfw[k] + sw + 2.0)
-    # nodes where roads meet at a sharp angle need more room
+    # roads meeting at a sharp angle need more room: push the junction out until one road's
+    # sidewalk clears the other road's asphalt
     for v in range(J):
         dirs = []
         for k, r in enumerate(spec.roads):
             if r.a == v:
-                dirs.append(center[k][min(3, len(center[k]) - 1)] - center[k][0])
+                d = center[k][min(3, len(center[k]) - 1)] - center[k][0]
             elif r.b == v:
-                dirs.append(center[k][max(-4, -len(center[k]))] - center[k][-1])
-        ang = np.sort([math.atan2(d[1], d[0]) for d in dirs])
-        gaps = np.diff(np.concatenate([ang, [ang[0] + 2 * math.pi]]))
-        g = gaps.min()
-        if g < math.radians(80):
-            rad[v] *= 1.0 + 0.6 * (math.radians(80) - g) / math.radians(80)
+                d = center[k][max(-4, -len(center[k]))] - center[k][-1]
+            else:
+                continue
+            dirs.append((math.atan2(d[1], d[0]), halfw[k]))
+        dirs.sort()
+        for i in range(len(dirs)):
+            (a0, h0), (a1, h1) = dirs[i], dirs[(i + 1) % len(dirs)]
+            g = (a1 - a0) % (2 * math.pi)
+            if g < math.radians(85):
+                rad[v] = max(rad[v], (h0 + h1 + sw + 1.0) / math.sin(g))
 
     # trimmed road centre lines and lanes
     trimmed = []
@@ -687,6 +700,9 @@ def build_town(spec: TownSpec) -> Town:
     if len(boxes) > MAX_TOWN_BOXES:
         raise AssertionError(f"{spec.name}: {len(boxes)} boxes > {MAX_TOWN_BOXES}")
     boxes_a = np.asarray(boxes, np.float32)
+    coll, src = _collision_proxies(boxes_a, np.asarray(collide, bool), np.asarray(kind))
+    if len(coll) > MAX_COLLIDERS:
+        raise AssertionError(f"{spec.name}: {len(coll)} collision proxies > {MAX_COLLIDERS}")
     ground = _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_edge, lane_idx,
                           lane_road)
     edges = np.array([(r.a, r.b) for r in spec.roads], np.int32)
@@ -694,6 +710,7 @@ def build_town(spec: TownSpec) -> Town:
         name=spec.name, extent=float(spec.extent), boxes=boxes_a,
         box_rgb=np.clip(np.asarray(rgb, np.float32), 0, 1), box_pattern=np.asarray(pattern, np.int32),
         box_collidable=np.asarray(collide, bool), box_kind=np.asarray(kind, np.int32),
+        collision_boxes=coll, collision_source=src,
         nodes=nodes.astype(np.float32), edges=edges,
         edge_length=np.array([_polyline_length(c) for c in center], np.float32),
         edge_lanes=np.array([r.lanes for r in spec.roads], np.int32),
@@ -706,6 +723,22 @@ def build_town(spec: TownSpec) -> Town:
         lane_width=float(lw), sidewalk=float(sw),
         ground=ground, ground_res=GROUND_RES, ground_origin=(0.0, 0.0),
     )
+
+
+def _collision_proxies(boxes, collide, kind):
+    """Collision proxies of the collidable boxes: same footprint, z in COLLIDER_Z; sidewalk slabs
+    split along their length into pieces no longer than COLLIDER_CHUNK."""
+    z0, z1 = COLLIDER_Z
+    out, src = [], []
+    for i in np.nonzero(collide)[0]:
+        cx, cy, _, hx, hy, _, yaw = boxes[i]
+        n = max(1, int(math.ceil(2 * hx / COLLIDER_CHUNK))) if kind[i] == KIND_SIDEWALK else 1
+        c, s = math.cos(yaw), math.sin(yaw)
+        for k in range(n):
+            off = -hx + (2 * k + 1) * hx / n
+            out.append([cx + c * off, cy + s * off, (z0 + z1) / 2, hx / n, hy, (z1 - z0) / 2, yaw])
+            src.append(i)
+    return np.asarray(out, np.float32).reshape(-1, 7), np.asarray(src, np.int32)
 
 
 def _straight_chunks(line: np.ndarray, tol: float) -> list[np.ndarray]:

@@ -1,0 +1,86 @@
+"""`vanderer show`: a town's top-down map, and the ego view at a pose beside it, as a PNG.
+
+    vanderer show town01 --out town01.png
+    vanderer show town03 --out t3.png --pose 300,250,1.57 --size 128
+    vanderer show town02 --out t2.png --start-pose 0      # the first start pose of seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("town", help="town01 .. town05")
+    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("--pose", default=None, help="x,y,yaw (metres, metres, radians): also render the ego view")
+    parser.add_argument("--start-pose", type=int, default=None, metavar="SEED",
+                        help="use the town's start pose of this seed as --pose")
+    parser.add_argument("--size", type=int, default=128, help="ego view size in pixels (default 128)")
+    parser.add_argument("--map-size", type=int, default=800, help="map side in pixels (default 800)")
+
+
+def parse_pose(text: str) -> np.ndarray:
+    parts = text.replace(" ", "").split(",")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not np.all(np.isfinite(vals)):
+        raise ValueError(f"--pose must be three numbers x,y,yaw, got {text!r}")
+    return np.asarray(vals, np.float32)
+
+
+def compose(town_name: str, pose=None, size: int = 128, map_size: int = 800) -> np.ndarray:
+    """The map image, with the ego view at `pose` (scaled up to the map's height) beside it."""
+    import cv2
+
+    from vanderer_jax.env import maps, towns
+
+    town = towns.get_town(town_name)
+    if pose is None:
+        return maps.draw_map(town, size_px=map_size)
+    pose = np.asarray(pose, np.float32)
+    if not (0 <= pose[0] <= town.extent and 0 <= pose[1] <= town.extent):
+        raise ValueError(f"--pose {pose[:2].tolist()} lies outside {town_name} (0..{town.extent:g} m)")
+    if not (8 <= size <= 1024 and size % 8 == 0):
+        raise ValueError(f"--size must be a multiple of 8 in [8, 1024], got {size}")
+    m = maps.draw_map(town, size_px=map_size)
+    # heading arrow at the pose
+    c = maps.world_to_px(town, pose[:2], map_size)
+    tip = maps.world_to_px(town, pose[:2] + 15.0 * np.array([np.cos(pose[2]), np.sin(pose[2])]), map_size)
+    cv2.arrowedLine(m, tuple(int(v) for v in c), tuple(int(v) for v in tip), (255, 255, 255), 3, cv2.LINE_AA,
+                    tipLength=0.35)
+    cv2.arrowedLine(m, tuple(int(v) for v in c), tuple(int(v) for v in tip), (220, 20, 20), 2, cv2.LINE_AA,
+                    tipLength=0.35)
+    ego = ego_view(town_name, pose, size)
+    ego = cv2.resize(ego, (map_size, map_size), interpolation=cv2.INTER_NEAREST)
+    return np.concatenate([m, np.full((map_size, 8, 3), 255, np.uint8), ego], 1)
+
+
+def ego_view(town_name: str, pose, size: int = 128) -> np.ndarray:
+    """uint8 (size, size, 3) ego view of a car at pose [x, y, yaw] in the town."""
+    from vanderer_jax.config import EnvConfig
+    from vanderer_jax.env import render, towns
+
+    cfg = EnvConfig(town=town_name, image_size=int(size))
+    world = render.world_from_town(towns.get_town(town_name))
+    return np.asarray(render.render_pose(world, np.asarray(pose, np.float32), cfg))
+
+
+def run(args: argparse.Namespace) -> int:
+    from vanderer_jax.env import maps, towns
+
+    if args.town not in towns.TOWN_NAMES:
+        raise ValueError(f"unknown town {args.town!r}; valid towns: {', '.join(towns.TOWN_NAMES)}")
+    pose = parse_pose(args.pose) if args.pose is not None else None
+    if args.start_pose is not None:
+        if pose is not None:
+            raise ValueError("give either --pose or --start-pose, not both")
+        pose = towns.get_town(args.town).start_poses(args.start_pose, 1)[0]
+    img = compose(args.town, pose, args.size, args.map_size)
+    maps.save_png(img, args.out)
+    print(f"wrote {args.out} ({img.shape[1]}x{img.shape[0]})" + (f", pose {np.round(pose, 2).tolist()}" if pose is not None else ""))
+    return 0
