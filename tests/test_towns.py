@@ -146,7 +146,9 @@ def test_mjcf_compiles_same_shapes():
         assert (m.ngeom, m.nq, m.nv, m.nu, m.ncam) == (mjcf.MAX_GEOMS, 3, 3, 3, 1)
         assert [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(3)] == ["car_x", "car_y", "car_yaw"]
         assert [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_ACTUATOR, j) for j in range(3)] == ["act_vx", "act_vy", "act_wz"]
-        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "car_geom") == mjcf.CAR_GEOM
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "car_geom") == mjcf.CAR_BOX_GEOM
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "car_collider") == mjcf.CAR_GEOM
+        np.testing.assert_allclose(m.geom_size[mjcf.CAR_BOX_GEOM], mjcf.CAR_HALF)
         assert m.opt.timestep == pytest.approx(0.05)
         np.testing.assert_allclose(m.body_quat[1], [1, 0, 0, 0])  # car frame not rotated
         # visual boxes at the slots the renderer uses, colliding with nothing
@@ -155,12 +157,13 @@ def test_mjcf_compiles_same_shapes():
         np.testing.assert_allclose(m.geom_pos[g], t.boxes[:, :3], atol=1e-4)
         np.testing.assert_allclose(m.geom_size[g], t.boxes[:, 3:6], rtol=1e-5)
         assert np.all(m.geom_conaffinity[:mjcf.COLLIDER_GEOM_OFFSET] == 0)
-        assert np.all(m.geom_contype[:mjcf.CAR_GEOM] == 0)
+        assert np.all(m.geom_contype[:mjcf.CAR_BOX_GEOM] == 0)
         # collision proxies, then padding that never collides
         gc = np.arange(C) + mjcf.COLLIDER_GEOM_OFFSET
         np.testing.assert_allclose(m.geom_pos[gc], t.collision_boxes[:, :3], atol=1e-4)
         assert np.all(m.geom_conaffinity[gc] == 1)
         assert np.all(m.geom_conaffinity[mjcf.COLLIDER_GEOM_OFFSET + C:mjcf.CAR_GEOM] == 0)
+        assert m.geom_contype[mjcf.CAR_BOX_GEOM] == 0
         assert set(t.collision_source.tolist()) == set(np.nonzero(t.box_collidable)[0].tolist())
         assert m.geom_contype[mjcf.CAR_GEOM] == 1 and m.geom_conaffinity[mjcf.CAR_GEOM] == 0
         mx = mjx.put_model(m)

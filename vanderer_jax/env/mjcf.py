@@ -14,12 +14,15 @@ Geom ids are the same in every town (one jit compile serves all of them):
   is "near" everything, which crowded out the building actually hit (measured: the car drove
   1.3 m into a building). Proxies taller than the car also make every box-box contact normal
   horizontal (a 0.15 m curb overlapping the car's bottom could otherwise push along z);
-- ``CAR_GEOM = MAX_GEOMS - 1``: the car, "car_geom" (group 1): a horizontal capsule along the car's
-  x axis, 4.2 m long, radius 0.9 m (footprint: a 4.2 x 1.8 m stadium inside CAR_HALF's box).
-  Not a box: MJX's box-box test catches the corner of a (slightly yawed) box car on the seam
-  between two proxies of one curb and stops a car that slides along it, where MuJoCo C slides on
-  (measured: 5.7 m apart after 3 s). With the capsule, 24 random crash drives per town agree
-  with MuJoCo C to <= 0.17 m.
+- ``CAR_BOX_GEOM = MAX_GEOMS - 2``: "car_geom", the car's 4.2 x 1.8 x 1.5 m box (group 1; its
+  shape for footprint tests and viewers, no contacts, no mass);
+- ``CAR_GEOM = MAX_GEOMS - 1``: "car_collider", what collides (group 1): a horizontal capsule
+  along the car's x axis, 4.2 m long, radius 0.9 m (footprint: a 4.2 x 1.8 m stadium inside the
+  box). Not the box: MJX's box-box test catches the corner of a (slightly yawed) box car on the
+  seam between two proxies of one curb and stops a car that slides along it, where MuJoCo C
+  slides on (measured: 5.7 m apart after 3 s). With the capsule, 24 random crash drives per town
+  agree with MuJoCo C to <= 0.17 m. "In collision" from MJX contacts:
+  ``any((c.dist < 0) & any(c.geom == CAR_GEOM, -1))``.
 
 The car is a body "car" at height ``CAR_Z`` whose frame is never rotated; joints, in this order:
 slide "car_x" (world x), slide "car_y" (world y), hinge "car_yaw" (about z), so ``qpos = [x, y,
@@ -45,8 +48,9 @@ MAX_COLLIDERS = _towns.MAX_COLLIDERS  # collision-proxy slots in every model
 GROUND_GEOM = 0
 BOX_GEOM_OFFSET = 1
 COLLIDER_GEOM_OFFSET = BOX_GEOM_OFFSET + MAX_BOXES
-MAX_GEOMS = 1 + MAX_BOXES + MAX_COLLIDERS + 1  # ground + boxes + proxies + car: ngeom of every town
-CAR_GEOM = MAX_GEOMS - 1
+MAX_GEOMS = 1 + MAX_BOXES + MAX_COLLIDERS + 2  # ground, boxes, proxies, car box + capsule: ngeom of every town
+CAR_BOX_GEOM = MAX_GEOMS - 2  # "car_geom": the car's 4.2 x 1.8 x 1.5 m box (shape only, no contacts)
+CAR_GEOM = MAX_GEOMS - 1  # "car_collider": the capsule that collides (the car's geom in contacts)
 RAY_GEOMGROUP = (1, 0, 0, 0, 0, 0)  # mjx.ray / mj_ray mask: ground and boxes, not car or proxies
 MAX_GEOM_PAIRS = 8  # MJX broadphase: narrowphase runs on the 8 nearest car-proxy pairs
 
@@ -154,9 +158,11 @@ def build_mjcf(town: _towns.Town, cfg: EnvConfig | None = None) -> str:
         '      <joint name="car_x" type="slide" axis="1 0 0"/>',
         '      <joint name="car_y" type="slide" axis="0 1 0"/>',
         '      <joint name="car_yaw" type="hinge" axis="0 0 1"/>',
-        f'      <geom name="car_geom" type="capsule" fromto="{_f(-(hx - CAR_RADIUS))} 0 0 {_f(hx - CAR_RADIUS)} 0 0"'
-        f' size="{_f(CAR_RADIUS)}"'
-        ' rgba="0.8 0.1 0.1 1" material="town" group="1" contype="1" conaffinity="0" condim="1"/>',
+        f'      <geom name="car_geom" type="box" size="{_f(hx)} {_f(hy)} {_f(hz)}" rgba="0.8 0.1 0.1 1"'
+        ' material="town" group="1" contype="0" conaffinity="0" mass="0"/>',
+        f'      <geom name="car_collider" type="capsule" fromto="{_f(-(hx - CAR_RADIUS))} 0 0 {_f(hx - CAR_RADIUS)} 0 0"'
+        f' size="{_f(CAR_RADIUS)}" rgba="0.8 0.1 0.1 0" group="1" contype="1" conaffinity="0" condim="1"'
+        ' mass="0"/>',
         f'      <camera name="ego" pos="{_f(CAMERA_FORWARD)} 0 {_f(cam_z)}" xyaxes="0 -1 0 0 0 1"'
         f' fovy="{_f(cfg.fov_deg)}"/>',
         '    </body>',
