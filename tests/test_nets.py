@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vanderer_jax.nets.layers import jit_fast_compile
+
 from vanderer_jax.config import get_preset
 from vanderer_jax.nets import cdit as cdit_mod
 from vanderer_jax.nets import rnd, vae
@@ -18,6 +20,7 @@ TINY = get_preset("tiny")
 LS = TINY.vae.latent_shape
 
 
+@jit_fast_compile
 def _perturb(params, key, scale=0.05):
     leaves, tdef = jax.tree_util.tree_flatten(params)
     keys = jax.random.split(key, len(leaves))
@@ -51,8 +54,8 @@ def test_unet_shapes_and_time_broadcast():
     m = unet_from_config(cfg)
     x = jax.random.normal(jax.random.key(1), (3, cfg.horizon, 2))
     cond = jax.random.normal(jax.random.key(2), (3, cfg.width))
-    params = m.init(jax.random.key(0), x, jnp.zeros((3,), jnp.int32), cond)
-    f = jax.jit(lambda p, x, t, c: m.apply(p, x, t, c))
+    params = jit_fast_compile(m.init)(jax.random.key(0), x, jnp.zeros((3,), jnp.int32), cond)
+    f = jit_fast_compile(lambda p, x, t, c: m.apply(p, x, t, c))
     out = f(params, x, jnp.full((3,), 4, jnp.int32), cond)
     assert out.shape == x.shape and bool(jnp.all(jnp.isfinite(out)))
     np.testing.assert_allclose(f(params, x, jnp.int32(4) + jnp.zeros((3,), jnp.int32), cond), out)
@@ -62,8 +65,8 @@ def test_context_transformer_shape():
     cfg = TINY.policy
     m = context_transformer_from_config(cfg)
     lat = jax.random.normal(jax.random.key(0), (2, cfg.context_frames) + LS)
-    params = m.init(jax.random.key(1), lat)
-    out = m.apply(params, lat)
+    params = jit_fast_compile(m.init)(jax.random.key(1), lat)
+    out = jit_fast_compile(m.apply)(params, lat)
     assert out.shape == (2, cfg.width)
     with pytest.raises(ValueError, match="frames"):
         m.apply(params, lat[:, :3])
@@ -82,14 +85,14 @@ def test_vae_encode_decode_shapes_uint8():
     params = vae.init_vae(jax.random.key(0), cfg)
     s = cfg.image_size
     img = jax.random.randint(jax.random.key(1), (2, 3, s, s, 3), 0, 256).astype(jnp.uint8)
-    enc = jax.jit(lambda p, i: vae.vae_encode(p, cfg, i))
+    enc = jit_fast_compile(lambda p, i: vae.vae_encode(p, cfg, i))
     z = enc(params, img)
     assert z.shape == (2, 3) + cfg.latent_shape and z.dtype == jnp.float32
     # float input in [0, 1] encodes the same
     np.testing.assert_allclose(enc(params, img.astype(jnp.float32) / 255.0), z, rtol=1e-5, atol=1e-5)
-    dec = jax.jit(lambda p, z: vae.vae_decode(p, cfg, z))(params, z)
+    dec = jit_fast_compile(lambda p, z: vae.vae_decode(p, cfg, z))(params, z)
     assert dec.shape == img.shape and float(dec.min()) >= 0.0 and float(dec.max()) <= 1.0
-    loss, aux = jax.jit(lambda p, i, k: vae.vae_loss(p, cfg, i, k))(params, img[0], jax.random.key(2))
+    loss, aux = jit_fast_compile(lambda p, i, k: vae.vae_loss(p, cfg, i, k))(params, img[0], jax.random.key(2))
     assert np.isfinite(float(loss)) and float(aux["kl"]) >= 0.0
     with pytest.raises(ValueError, match="shape"):
         vae.vae_encode(params, cfg, img[..., :2])
@@ -105,24 +108,25 @@ def test_cdit_fresh_predicts_zero_and_kv_reuse():
     act = jax.random.normal(ks[2], (2, 3))
     t = jnp.array([3, 70], jnp.int32)
     off = jnp.array([1.0, 4.0])
-    params = m.init(ks[3], x, t, ctx, act, off)
-    out = m.apply(params, x, t, ctx, act, off)
+    params = jit_fast_compile(m.init)(ks[3], x, t, ctx, act, off)
+    ap = jit_fast_compile(m.apply, static_argnames=("method",))
+    out = ap(params, x, t, ctx, act, off)
     assert out.shape == x.shape
     assert bool(jnp.all(out == 0.0)), "adaLN-Zero + zero final layer: a fresh CDiT predicts exactly 0"
 
     # with non-zero weights: per-frame kv -> window kv -> denoise equals the one-shot call
     p2 = _perturb(params, jax.random.key(5))
-    fkv = m.apply(p2, ctx, method=cdit_mod.CDiT.frame_kv)
+    fkv = ap(p2, ctx, method=cdit_mod.CDiT.frame_kv)
     L = (LS[0] // cfg.patch_size) * (LS[1] // cfg.patch_size)
     assert fkv.shape == (2, f, cfg.depth, 2, L, cfg.width)
-    kv = m.apply(p2, fkv, method=cdit_mod.CDiT.window_kv)
+    kv = ap(p2, fkv, method=cdit_mod.CDiT.window_kv)
     assert kv.shape == (2, cfg.depth, 2, f * L, cfg.width)
-    np.testing.assert_allclose(kv, m.apply(p2, ctx, method=cdit_mod.CDiT.encode_context), rtol=1e-6)
-    eps = m.apply(p2, x, t, kv, act, off, method=cdit_mod.CDiT.denoise)
-    np.testing.assert_allclose(eps, m.apply(p2, x, t, ctx, act, off), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(kv, ap(p2, ctx, method=cdit_mod.CDiT.encode_context), rtol=1e-6)
+    eps = ap(p2, x, t, kv, act, off, method=cdit_mod.CDiT.denoise)
+    np.testing.assert_allclose(eps, ap(p2, x, t, ctx, act, off), rtol=1e-5, atol=1e-6)
     assert float(jnp.abs(eps).max()) > 0
     # the frame slot matters: swapping two context frames changes the prediction
-    eps_swapped = m.apply(p2, x, t, ctx[:, ::-1], act, off)
+    eps_swapped = ap(p2, x, t, ctx[:, ::-1], act, off)
     assert float(jnp.abs(eps_swapped - eps).max()) > 1e-4
 
 
@@ -131,22 +135,30 @@ def test_nomad_encoder_shape():
     m = nomad_encoder_from_config(cfg)
     s = cfg.image_size
     frames = jax.random.uniform(jax.random.key(0), (2, cfg.context_frames, s, s, 3))
-    params = m.init(jax.random.key(1), frames)
-    out = jax.jit(m.apply)(params, frames)
+    params = jit_fast_compile(m.init)(jax.random.key(1), frames)
+    out = jit_fast_compile(m.apply)(params, frames)
     assert out.shape == (2, cfg.encoding_size) and bool(jnp.all(jnp.isfinite(out)))
 
 
 def test_rnd_error_and_loss():
     params = rnd.init_rnd(jax.random.key(0), LS)
     lat = jax.random.normal(jax.random.key(1), (2, 3) + LS)
-    err = rnd.rnd_error(params, lat)
+
+    @jit_fast_compile
+    def run(params, lat):
+        err = rnd.rnd_error(params, lat)
+        err3 = rnd.rnd_error(params.target, params.predictor, lat)
+        # the loss trains the predictor only; one SGD step lowers the error on the batch
+        g = jax.grad(rnd.rnd_loss)(params.predictor, params.target, lat[0])
+        pred = jax.tree_util.tree_map(lambda p, d: p - 1e-3 * d, params.predictor, g)
+        before = rnd.rnd_loss(params.predictor, params.target, lat[0])
+        after = rnd.rnd_loss(pred, params.target, lat[0])
+        masked = rnd.rnd_loss(params.predictor, params.target, lat[0], jnp.array([True, False, False]))
+        return err, err3, g, before, after, masked
+
+    err, err3, g, before, after, masked = run(params, lat)
     assert err.shape == (2, 3) and bool(jnp.all(err > 0))
-    np.testing.assert_allclose(rnd.rnd_error(params.target, params.predictor, lat), err)
-    # the loss trains the predictor only: its gradient w.r.t. the target is not asked for, and a
-    # few SGD steps lower the error on the batch
-    g = jax.grad(rnd.rnd_loss)(params.predictor, params.target, lat[0])
+    np.testing.assert_allclose(err3, err)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
-    pred = jax.tree_util.tree_map(lambda p, d: p - 1e-3 * d, params.predictor, g)
-    assert float(rnd.rnd_loss(pred, params.target, lat[0])) < float(rnd.rnd_loss(params.predictor, params.target, lat[0]))
-    m = jnp.array([True, False, False])
-    np.testing.assert_allclose(rnd.rnd_loss(params.predictor, params.target, lat[0], m), err[0, 0], rtol=1e-6)
+    assert float(after) < float(before)
+    np.testing.assert_allclose(masked, err[0, 0], rtol=1e-6)

@@ -139,3 +139,25 @@ class PreNormBlock(nn.Module):
 def count_params(tree) -> int:
     """Number of scalars in a pytree of arrays or ShapeDtypeStructs."""
     return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree)))
+
+
+# XLA options for functions that run once (parameter initialisation, tests): a parameter init is
+# mostly per-parameter random-number graphs whose optimised compile dominates (e.g. ~4x slower for
+# the NoMaD encoder on CPU); results are the same at any optimisation level.
+FAST_COMPILE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def jit_fast_compile(fn, **jit_kwargs):
+    """`jax.jit` with cheap-compile XLA options: for run-once functions (inits), not hot paths."""
+    fast = jax.jit(fn, compiler_options=FAST_COMPILE_OPTIONS, **jit_kwargs)
+    plain = jax.jit(fn, **jit_kwargs)
+
+    def call(*args, **kwargs):
+        try:
+            return fast(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 - an XLA build that rejects the options
+            if "option" not in str(e).lower():
+                raise
+            return plain(*args, **kwargs)
+
+    return call

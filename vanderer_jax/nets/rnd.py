@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from vanderer_jax.nets.layers import jit_fast_compile
+
 RND_FEATURES = 64
 
 
@@ -54,7 +56,7 @@ def init_rnd(key, latent_shape) -> RNDParams:
         raise ValueError(f"init_rnd expects latent_shape (h, w, c), got {latent_shape}")
     kt, kp = jax.random.split(key)
     x = jnp.zeros((1,) + latent_shape, jnp.float32)
-    return RNDParams(_TARGET.init(kt, x), _PREDICTOR.init(kp, x))
+    return jit_fast_compile(lambda kt, kp: RNDParams(_TARGET.init(kt, x), _PREDICTOR.init(kp, x)))(kt, kp)
 
 
 def _flat(fn, latents):

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from vanderer_jax.config import VAEConfig
-from vanderer_jax.nets.layers import group_norm
+from vanderer_jax.nets.layers import group_norm, jit_fast_compile
 
 
 class ResBlock2D(nn.Module):
@@ -117,7 +117,7 @@ def _to_unit_range(images):
 def init_vae(key, cfg: VAEConfig):
     """Fresh VAE parameters for `cfg`."""
     s = cfg.image_size
-    return _module(cfg).init(key, jnp.zeros((1, s, s, 3), jnp.float32))
+    return jit_fast_compile(lambda k: _module(cfg).init(k, jnp.zeros((1, s, s, 3), jnp.float32)))(key)
 
 
 def _flat_apply(fn, x, inner_ndim: int):

@@ -1,0 +1,122 @@
+"""The diffusion policy's pure functions (tiny preset)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from vanderer_jax.nets.layers import jit_fast_compile
+
+from vanderer_jax import policy
+from vanderer_jax.config import get_preset
+
+TINY = get_preset("tiny")
+CFG = TINY.policy
+LS = TINY.vae.latent_shape
+
+
+@pytest.fixture(scope="module")
+def params():
+    return policy.init_policy(jax.random.key(0), CFG, LS)
+
+
+def test_normalisation_roundtrip_and_range():
+    rng = np.random.default_rng(0)
+    deltas = rng.uniform(-10, 20, size=(5, CFG.horizon, 2)).astype(np.float32)
+    a = policy.normalize_deltas(deltas, CFG)
+    np.testing.assert_allclose(policy.unnormalize_deltas(a, CFG), deltas, rtol=1e-5, atol=1e-4)
+    lo = np.asarray(CFG.action_min) * CFG.waypoint_spacing
+    hi = np.asarray(CFG.action_max) * CFG.waypoint_spacing
+    np.testing.assert_allclose(policy.normalize_deltas(np.stack([lo, hi])[None], CFG), [[[-1, -1], [1, 1]]], atol=1e-6)
+    # numpy re-derivation of NoMaD's normalisation
+    ref = 2 * ((deltas / CFG.waypoint_spacing) - CFG.action_min) / (np.subtract(CFG.action_max, CFG.action_min)) - 1
+    np.testing.assert_allclose(a, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_deltas_waypoints_roundtrip():
+    rng = np.random.default_rng(1)
+    deltas = rng.normal(size=(3, CFG.horizon, 2)).astype(np.float32)
+    wp = policy.deltas_to_waypoints(deltas)
+    np.testing.assert_allclose(wp, np.cumsum(deltas, axis=1), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(policy.waypoints_to_deltas(wp), deltas, rtol=1e-5, atol=1e-5)
+    a = rng.uniform(-1, 1, size=(CFG.horizon, 2)).astype(np.float32)
+    np.testing.assert_allclose(policy.waypoints_to_actions(policy.actions_to_waypoints(a, CFG), CFG), a,
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_sample_actions_deterministic_vmappable_and_crn(params):
+    lat = jax.random.normal(jax.random.key(1), (2, CFG.context_frames) + LS)
+    noise = jax.random.normal(jax.random.key(2), (2, 3, CFG.horizon, 2))
+    keys = jax.random.split(jax.random.key(3), 2)
+    f = jit_fast_compile(lambda p, l, n, k: policy.sample_actions(p, CFG, l, n, k))
+    w0 = f(params, lat[0], noise[0], keys[0])
+    assert w0.shape == (3, CFG.horizon, 2) and bool(jnp.all(jnp.isfinite(w0)))
+    np.testing.assert_array_equal(f(params, lat[0], noise[0], keys[0]), w0)
+    # vmapped over environments == one at a time
+    wv = jit_fast_compile(jax.vmap(lambda l, n, k: policy.sample_actions(params, CFG, l, n, k)))(lat, noise, keys)
+    np.testing.assert_allclose(wv[0], w0, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(wv[1], f(params, lat[1], noise[1], keys[1]), rtol=1e-5, atol=1e-5)
+    # the sample lies in the normalised box (x0 clipped) -> bounded per-step deltas
+    d = policy.waypoints_to_deltas(w0)
+    lo = np.asarray(CFG.action_min) * CFG.waypoint_spacing - 1e-4
+    hi = np.asarray(CFG.action_max) * CFG.waypoint_spacing + 1e-4
+    assert bool(jnp.all((d >= lo) & (d <= hi)))
+
+
+def test_denoise_actions_common_random_numbers(params):
+    """Each candidate's action depends only on its own initial noise and chain noise."""
+    lat = jax.random.normal(jax.random.key(4), (CFG.context_frames,) + LS)
+    c_t = policy.encode_context(params, CFG, lat)
+    x_T = jax.random.normal(jax.random.key(5), (3, CFG.horizon, 2))
+    chain = jax.random.normal(jax.random.key(6), (CFG.num_diffusion_steps, 3, CFG.horizon, 2))
+    f = jit_fast_compile(lambda c, x, z: policy.denoise_actions(params, CFG, c, x, z))
+    a = f(c_t, x_T, chain)
+    b = f(c_t, x_T[::-1], chain[:, ::-1])
+    np.testing.assert_allclose(a, b[::-1], rtol=1e-5, atol=1e-6)
+    assert bool(jnp.all(jnp.abs(a) <= 1.0))
+    with pytest.raises(ValueError, match="chain_noise"):
+        policy.denoise_actions(params, CFG, c_t, x_T, chain[:, :2])
+    with pytest.raises(ValueError, match="latents"):
+        policy.encode_context(params, CFG, lat[:3])
+
+
+def test_policy_loss_decreases(params):
+    b = 4
+    lat = jax.random.normal(jax.random.key(7), (b, CFG.context_frames) + LS)
+    acts = jnp.tanh(jax.random.normal(jax.random.key(8), (b, CFG.horizon, 2)))
+    opt = optax.adam(3e-3)
+    key = jax.random.key(9)  # a fixed key: the same t and noise every step -> a fixed objective
+
+    @jit_fast_compile
+    def step(p, s):
+        (loss, _), g = jax.value_and_grad(policy.policy_loss, has_aux=True)(p, CFG, lat, acts, key)
+        u, s = opt.update(g, s, p)
+        return optax.apply_updates(p, u), s, loss
+
+    p, s = params, opt.init(params)
+    losses = []
+    for _ in range(20):
+        p, s, loss = step(p, s)
+        losses.append(float(loss))
+    assert np.all(np.isfinite(losses))
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_nomad_sample_and_loss():
+    cfg = TINY.nomad
+    params = policy.init_nomad(jax.random.key(0), cfg)
+    s = cfg.image_size
+    frames = jax.random.randint(jax.random.key(1), (2, cfg.context_frames, s, s, 3), 0, 256).astype(jnp.uint8)
+    acts = jnp.tanh(jax.random.normal(jax.random.key(2), (2, cfg.horizon, 2)))
+
+    @jit_fast_compile
+    def run(p, fr, a, k):
+        loss, _ = policy.nomad_loss(p, cfg, fr, a, k)
+        wp = policy.sample_actions_nomad(p, cfg, fr[0], jax.random.normal(k, (cfg.num_samples, cfg.horizon, 2)), k)
+        return loss, wp
+
+    loss, wp = run(params, frames, acts, jax.random.key(3))
+    assert np.isfinite(float(loss)) and wp.shape == (cfg.num_samples, cfg.horizon, 2)
+    with pytest.raises(ValueError, match="frames"):
+        policy.encode_context_nomad(params, cfg, frames[0, :3])
