@@ -1,0 +1,376 @@
+"""Expert data: route planner, expert driver, dataset format, samplers, resumable collection."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from vanderer_jax.config import EnvConfig, get_preset
+from vanderer_jax.data import collect as col
+from vanderer_jax.data import dataset as ds
+from vanderer_jax.data import expert, planner
+from vanderer_jax.env import controller as ctl
+from vanderer_jax.env import towns
+
+# ----------------------------------------------------------------------------- planner
+
+
+def grid_graph(n=5, step=100.0):
+    nodes = np.array([(i * step, j * step) for j in range(n) for i in range(n)], float)
+    edges = []
+    for j in range(n):
+        for i in range(n):
+            k = j * n + i
+            if i + 1 < n:
+                edges.append((k, k + 1))
+            if j + 1 < n:
+                edges.append((k, k + n))
+    return planner.RoadGraph.undirected(nodes, np.array(edges))
+
+
+def test_shortest_path_on_grid_is_manhattan():
+    g = grid_graph()
+    path, length = planner.shortest_path(g, 0, 24)
+    assert length == pytest.approx(800.0)
+    assert path[0] == 0 and path[-1] == 24 and len(path) == 9
+    assert planner.path_length(g, path) == pytest.approx(length)
+
+
+def test_random_routes_have_the_asked_length_and_no_u_turns():
+    g = grid_graph()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        path, length = planner.random_route(g, rng, (0, 1), 60.0, 300.0)
+        assert path[:2] == [0, 1]
+        assert 60.0 <= length <= 300.0
+        assert planner.path_length(g, path[1:]) == pytest.approx(length)
+        for a, b, c in zip(path[:-2], path[1:-1], path[2:]):
+            assert a != c, f"U-turn at node {b}: {path}"
+
+
+def test_directed_graph_respects_one_way_roads():
+    nodes = np.array([[0, 0], [100, 0], [100, 100], [0, 100]], float)
+    g = planner.RoadGraph(nodes, np.array([[0, 1], [1, 2], [2, 3], [3, 0]]), np.full(4, 100.0))  # a one-way loop
+    path, length = planner.shortest_path(g, 1, 0)
+    assert path == [1, 2, 3, 0] and length == pytest.approx(300.0)
+    long = planner.chain_routes(g, np.random.default_rng(1), (0, 1), 1000.0, 60, 300)
+    for a, b in zip(long[:-1], long[1:]):
+        assert g.has_arc(a, b)
+    assert planner.path_length(g, long) >= 1000.0
+
+
+@pytest.mark.parametrize("name", towns.TOWN_NAMES)
+def test_town_routes_follow_lanes(name):
+    town = towns.get_town(name)
+    g = planner.RoadGraph.from_town(town)
+    rng = np.random.default_rng(3)
+    pose = town.start_poses(5, 1)[0]
+    u, v = planner.nearest_directed_edge(g, pose[:2], pose[2])
+    path = planner.chain_routes(g, rng, (u, v), 800.0)
+    for a, b in zip(path[:-1], path[1:]):
+        assert town.lanes_between(a, b), f"{name}: no lane {a}->{b}"
+    poly = expert.plan_route(town, g, pose, 600.0, np.random.default_rng(4), expert.ExpertConfig())
+    assert np.linalg.norm(poly[0] - pose[:2]) < 4.0  # starts at the car (a lane width at most)
+    assert planner.polyline_length(poly) >= 600.0 - 1.0
+    steps = np.linalg.norm(np.diff(poly, axis=0), axis=-1)
+    assert np.all(steps <= 0.5 + 1e-3)
+
+
+def test_resample_polyline_spacing():
+    poly = np.array([[0, 0], [10, 0], [10, 10]], float)
+    r = planner.resample_polyline(poly, 0.5)
+    assert r.shape == (41, 2)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(r, axis=0), axis=-1)[:19], 0.5, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- expert with a kinematic stand-in env
+
+
+@struct.dataclass
+class _S:
+    obs: dict
+    info: dict
+
+
+class KinematicEnv:
+    """Stand-in for VandererEnv with the same protocol: the env's PID controller on an ideal
+    unicycle, the exact footprint test against the town's boxes, frames = a colour per town."""
+
+    def __init__(self, names, cfg: EnvConfig):
+        self.cfg = cfg
+        self.town_names = tuple(names)
+        self.num_towns = len(names)
+        self.p = ctl.params_from_config(cfg)
+        from vanderer_jax.env.env import footprint_overlap  # noqa: F401 (exact test, if present)
+
+    def reset_at(self, pose, town_index=0):
+        s = self.cfg.image_size
+        rgb = jnp.broadcast_to((40 * (jnp.asarray(town_index) + 1)).astype(jnp.uint8), (s, s, 3))
+        return _S({"rgb": rgb}, {"pose": jnp.asarray(pose, jnp.float32), "in_collision": jnp.zeros((), bool),
+                                 "pid": ctl.init_pid_state(), "speed": jnp.zeros(())})
+
+    def step(self, st, wp):
+        pose0 = st.info["pose"]
+        w = ctl.robot_to_world(pose0, wp[: self.cfg.exec_waypoints])
+
+        def sub(c, _):
+            pose, pid, speed = c
+            cmd, pid = ctl.pid_control(self.p, pid, pose, speed, w, self.cfg.sim_dt)
+            return (ctl.unicycle_step(pose, cmd, self.cfg.sim_dt), pid, pid.v_cmd), None
+
+        (pose, pid, speed), _ = jax.lax.scan(sub, (pose0, ctl.begin_call(st.info["pid"]), st.info["speed"]),
+                                             None, length=self.cfg.substeps)
+        info = dict(st.info, pose=pose, pid=pid, speed=speed)
+        return _S(st.obs, info)
+
+
+def _footprint_collides(town, poses):
+    return [towns.car_collides(town, *p, margin=0.0) for p in poses]
+
+
+def test_expert_follows_lanes_with_the_kinematic_env():
+    cfg = EnvConfig(image_size=8)
+    names = ["town01", "town02"]
+    env = KinematicEnv(names, cfg)
+    tw = [towns.get_town(n) for n in names]
+    poses = np.concatenate([expert.start_poses(tw[0], 11, 2), expert.start_poses(tw[1], 12, 2)])
+    tix = np.array([0, 0, 1, 1])
+    ec = expert.ExpertConfig()
+    rgb, pose, alive, routes = expert.drive_batch(env, tw, tix, poses, 20, ec, np.random.default_rng(0),
+                                                  chunk_calls=10)
+    assert rgb.shape == (20, 4, 8, 8, 3) and pose.shape == (20, 4, 3)
+    assert alive.all()
+    step_len = np.linalg.norm(np.diff(pose[:, :, :2], axis=0), axis=-1)
+    assert np.median(step_len) == pytest.approx(cfg.cruise_speed * cfg.sim_dt * cfg.substeps, rel=0.1)
+    for b in range(4):
+        pts = np.asarray(routes.points[b][: int(routes.length[b])])
+        dev = np.min(np.linalg.norm(pts[None] - pose[:, b, None, :2], axis=-1), axis=1)
+        assert dev.max() < 1.0
+        assert not any(_footprint_collides(tw[tix[b]], pose[:, b]))
+
+
+def test_good_prefix_and_cut_drives():
+    alive = np.ones((30, 3), bool)
+    alive[20:, 1] = False  # collided at call 20
+    alive[5:, 2] = False  # too short after the cut
+    keep = expert.good_prefix(alive, cut_before=3)
+    assert keep.tolist() == [30, 17, 2]
+    frames = np.zeros((30, 3, 4, 4, 3), np.uint8)
+    poses = np.zeros((30, 3, 3), np.float32)
+    out = expert.cut_drives(frames, poses, alive, expert.ExpertConfig(cut_before=3, min_drive=12))
+    assert out["frames"].shape[0] == 47
+    assert sorted(set(out["drive"].tolist())) == [0, 1]
+    assert out["step"][:30].tolist() == list(range(30))
+
+
+@pytest.mark.slow
+def test_expert_drives_the_real_env_collision_free():
+    from vanderer_jax.env.env import VandererEnv
+
+    cfg = get_preset("tiny").env
+    env = VandererEnv(["town02"], cfg)
+    tw = [towns.get_town("town02")]
+    poses = expert.start_poses(tw[0], 21, 2)
+    rgb, pose, alive, routes = expert.drive_batch(env, tw, np.zeros(2, np.int32), poses, 20,
+                                                  expert.ExpertConfig(), np.random.default_rng(0))
+    assert alive.all(), alive.sum(0)
+    assert rgb.dtype == np.uint8 and rgb.std() > 1.0
+    assert not any(_footprint_collides(tw[0], pose.reshape(-1, 3)))
+    step_len = np.linalg.norm(np.diff(pose[:, :, :2], axis=0), axis=-1)
+    assert np.median(step_len) > 3.5
+
+
+# ----------------------------------------------------------------------------- actions
+
+
+def nomad_reference_actions(poses_window, spacing, amin, amax):
+    """NoMaD's data pipeline re-derived in numpy: to_local_coords -> get_delta -> / spacing ->
+    normalize_data (x - min) / (max - min) * 2 - 1."""
+    p0 = poses_window[0]
+    c, s = np.cos(p0[2]), np.sin(p0[2])
+    rot = np.array([[c, -s], [s, c]])
+    local = (poses_window[:, :2] - p0[:2]) @ rot  # = R(-yaw) (p - p0), NoMaD's to_local_coords
+    deltas = np.diff(local, axis=0) / spacing
+    amin, amax = np.asarray(amin), np.asarray(amax)
+    return (deltas - amin) / (amax - amin) * 2 - 1
+
+
+def test_normalisation_matches_nomad_formula():
+    from vanderer_jax import policy
+
+    pc = get_preset("tiny").policy
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        yaw = np.cumsum(rng.normal(0, 0.2, 9)) + rng.uniform(-3, 3)
+        xy = np.cumsum(np.stack([5 * np.cos(yaw), 5 * np.sin(yaw)], -1), 0) + rng.uniform(-50, 50, 2)
+        win = np.concatenate([xy, yaw[:, None]], -1).astype(np.float32)
+        ref = nomad_reference_actions(win.astype(np.float64), pc.waypoint_spacing, pc.action_min, pc.action_max)
+        got = np.asarray(ds.policy_actions(jnp.asarray(win), pc))
+        np.testing.assert_allclose(got, ref, atol=2e-5)
+        # the policy module's normalisation of metric deltas agrees, and the round trip is exact
+        deltas_m = np.asarray(ds.future_deltas(jnp.asarray(win), 1.0))
+        np.testing.assert_allclose(np.asarray(policy.normalize_deltas(deltas_m, pc)), got, atol=2e-5)
+        wps = np.asarray(policy.actions_to_waypoints(jnp.asarray(got), pc))
+        np.testing.assert_allclose(wps, np.cumsum(deltas_m, 0), atol=1e-3)
+
+
+def test_world_model_action_matches_rollout_convention():
+    from vanderer_jax import world_model
+
+    pose0 = jnp.array([10.0, -3.0, 0.7])
+    wps_robot = jnp.array([[4.0, 0.5], [8.5, 2.0]])
+    world = ctl.robot_to_world(pose0, wps_robot)
+    pose1 = jnp.array([world[0, 0], world[0, 1], 1.3])
+    a = ds.wm_action(pose0, pose1, "chord")
+    r = world_model.rollout_actions(wps_robot[:1][None], 1)[0, 0]
+    np.testing.assert_allclose(np.asarray(a), np.asarray(r), atol=1e-5)
+    p = ds.wm_action(pose0, pose1, "pose")
+    assert float(p[2]) == pytest.approx(0.6, abs=1e-5)
+
+
+# ----------------------------------------------------------------------------- windows and splits
+
+
+def test_windows_never_cross_drive_boundaries():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(1, 40, 30)
+    drive = np.repeat(np.arange(30), lengths)
+    step = np.concatenate([np.arange(n) for n in lengths])
+    idx = ds.window_index(drive, step, 4, 8)
+    assert idx.size == int(np.sum(np.maximum(0, lengths - 11)))
+    for i in idx:
+        assert np.all(drive[i - 3:i + 9] == drive[i])
+        assert np.all(np.diff(step[i - 3:i + 9]) == 1)
+    # a gap in the steps of one drive also breaks windows
+    step2 = step.copy()
+    first = int(np.flatnonzero(lengths >= 30)[0])
+    s0 = int(np.sum(lengths[:first]))
+    step2[s0 + 15:s0 + lengths[first]] += 1
+    idx2 = ds.window_index(drive, step2, 4, 8)
+    assert not any(s0 + 4 <= i <= s0 + 22 and drive[i] == first and step2[i + 8] - step2[i - 3] != 11 for i in idx2)
+    assert idx2.size < idx.size
+    # samplers draw only from the index: gathered contexts stay in one drive
+    poses = np.zeros((drive.size, 3), np.float32)
+    poses[:, 0] = drive * 1000.0 + step * 5.0
+    pc = get_preset("tiny").policy
+    ctx, act = ds.sample_policy_batch(jax.random.PRNGKey(0), jnp.asarray(poses), jnp.asarray(poses),
+                                      jnp.asarray(idx), 64, pc)
+    ctx = np.asarray(ctx)
+    assert np.all(np.diff(ctx[:, :, 0], axis=1) == pytest.approx(5.0))
+    np.testing.assert_allclose(np.asarray(act), np.asarray(ds.normalize_deltas(
+        jnp.array([1.0, 0.0]), pc.action_min, pc.action_max)) * np.ones((64, 8, 1)), atol=1e-5)
+
+
+def test_wm_pairs_offsets_and_targets():
+    drive = np.repeat(np.arange(3), 30)
+    step = np.tile(np.arange(30), 3)
+    poses = np.zeros((90, 3), np.float32)
+    poses[:, 0] = step * 5.0
+    lat = np.arange(90, dtype=np.float32)[:, None, None, None] * np.ones((1, 2, 2, 1), np.float32)
+    idx = ds.window_index(drive, step, 4, 8)
+    ctx, a, off, tgt = ds.sample_wm_batch(jax.random.PRNGKey(1), jnp.asarray(lat), jnp.asarray(poses),
+                                          jnp.asarray(idx), 128, 4, 8)
+    off = np.asarray(off)
+    assert off.min() >= 1 and off.max() <= 8 and len(set(off.tolist())) > 4
+    cur = np.asarray(ctx)[:, -1, 0, 0, 0]
+    np.testing.assert_allclose(np.asarray(tgt)[:, 0, 0, 0], cur + off)
+    np.testing.assert_allclose(np.asarray(a)[:, 0], 5.0 * off, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(a)[:, 1:], 0.0, atol=1e-5)
+
+
+def test_val_split_is_by_drive_per_town():
+    drive = np.concatenate([np.repeat(np.arange(10), 5), np.repeat(np.arange(10), 5) + 2 ** 20])
+    town = np.repeat([0, 1], 50)
+    m = ds.val_drive_mask(drive, town, 0.1)
+    assert set(drive[m].tolist()) == {9, 2 ** 20 + 9}
+    assert not ds.val_drive_mask(drive[:5], town[:5], 0.1).any()  # one drive: all train
+
+
+# ----------------------------------------------------------------------------- format
+
+
+def test_manifest_hash_changes_with_content(tmp_path):
+    fr, po, dr, st = ds.synthetic_drives(2, 12, 16)
+    a = ds.write_shard(str(tmp_path / "a"), "town01", 0, 0, fr, po, dr, st)
+    b = ds.write_shard(str(tmp_path / "b"), "town01", 0, 0, fr, po, dr, st, compress=True)
+    assert a["sha256"] == b["sha256"]  # content hash, not file bytes
+    fr2 = fr.copy()
+    fr2[3, 1, 1, 0] ^= 1
+    c = ds.write_shard(str(tmp_path / "c"), "town01", 0, 0, fr2, po, dr, st)
+    assert c["sha256"] != a["sha256"]
+    m0 = ds.add_shard(ds.new_manifest(16, ["town01"]), a)
+    m1 = ds.add_shard(ds.new_manifest(16, ["town01"]), c)
+    assert m0["content_hash"] != m1["content_hash"]
+    ds.write_manifest(str(tmp_path / "a"), m0)
+    data = ds.load_expert_data(str(tmp_path / "a"), verify=True)
+    assert len(data) == 24 and data.frames.dtype == np.uint8 and data.poses.shape == (24, 3)
+    assert not [f for f in os.listdir(tmp_path / "a") if f.startswith(".tmp")]
+
+
+def test_loader_errors_are_clear(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        ds.load_expert_data(str(tmp_path / "nope"))
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(FileNotFoundError, match="vanderer collect"):
+        ds.load_expert_data(str(tmp_path / "empty"))
+    ds.write_synthetic(str(tmp_path / "d"), ["town01"], 2, 12, 16, all_towns=list(towns.TOWN_NAMES))
+    with pytest.raises(ValueError, match="town 'town09'"):
+        ds.load_expert_data(str(tmp_path / "d"), towns=["town09"])
+    with pytest.raises(ValueError, match="unknown town"):
+        col.parse_towns("town01,townX")
+
+
+def test_encode_latents_equals_vae_encode():
+    from vanderer_jax.nets import vae as vae_net
+
+    vcfg = get_preset("tiny").vae
+    params = vae_net.init_vae(jax.random.PRNGKey(0), vcfg)
+    fr, _, _, _ = ds.synthetic_drives(1, 10, 32)
+    import dataclasses
+
+    cfg2 = dataclasses.replace(vcfg, scale_factor=2.5)
+    z = ds.encode_latents(params, cfg2, fr, chunk=4)  # 10 frames in padded chunks of 4
+    ref = np.asarray(vae_net.vae_encode(params, cfg2, fr))
+    np.testing.assert_allclose(z, ref, rtol=1e-4, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- collection
+
+
+def _collect(out, frames, **kw):
+    cfg = EnvConfig(image_size=8)
+    env = KinematicEnv(["town01", "town02"], cfg)
+    return col.collect(out, ["town01", "town02"], frames, cfg, batch=4, calls=16, seed=3, chunk_calls=8,
+                       env=env, progress=False, log=lambda *a: None, **kw)
+
+
+def test_collect_is_resumable_and_deterministic(tmp_path):
+    full = _collect(str(tmp_path / "full"), 120)
+    assert full["per_town"]["town01"]["frames"] >= 60 and full["per_town"]["town02"]["frames"] >= 60
+    # an interrupted run: stop after the first round, then resume
+    part = str(tmp_path / "part")
+    m1 = _collect(part, 120, max_rounds=1)
+    assert m1["frames"] < full["frames"]
+    first_files = {r["file"]: r["sha256"] for r in m1["shards"]}
+    m2 = _collect(part, 120)
+    assert m2["content_hash"] == full["content_hash"]
+    for f, h in first_files.items():  # finished shards are kept
+        assert {r["file"]: r["sha256"] for r in m2["shards"]}[f] == h
+    # a finished collection is a no-op; asking for more continues it
+    m3 = _collect(part, 120)
+    assert m3["content_hash"] == full["content_hash"] and m3["last_run"]["rounds"] == 0
+    m4 = _collect(part, 200)
+    assert m4["frames"] > full["frames"]
+    with open(os.path.join(part, "manifest.json")) as f:
+        assert json.load(f)["content_hash"] == m4["content_hash"]
+    d = ds.load_expert_data(part, split="all")
+    assert d.num_drives == m4["drives"]
+    with pytest.raises(ValueError, match="seed"):
+        col.collect(part, ["town01"], 10, EnvConfig(image_size=8), batch=4, calls=16, seed=4,
+                    env=KinematicEnv(["town01"], EnvConfig(image_size=8)), progress=False)
