@@ -75,7 +75,8 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
 
     def one_call(carry, k):
         state, frames, memory = carry
-        wp, memory, info = guidance._guided_step(params, cfg, frames, memory, k)
+        oracle = dict(env=env, env_state=state) if guidance.needs_env(cfg) else {}
+        wp, memory, info = guidance._guided_step(params, cfg, frames, memory, k, **oracle)
         state = env.step(state, wp)
         frames = _push_frame(frames, state.obs["rgb"])
         return (state, frames, memory), _record(state, wp, info)
@@ -97,7 +98,8 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
 
     k_reset, k_run = jax.random.split(key)
     step_env = jax.jit(env.step)
-    step_policy = guidance.make_guided_step(cfg)
+    oracle = guidance.needs_env(cfg)
+    step_policy = guidance.make_guided_step(cfg, env=env if oracle else None)
     state = jax.jit(env.reset)(k_reset)
     frames = _initial_frames(cfg, state.obs["rgb"])
     memory = guidance.init_memory(params, cfg)
@@ -108,7 +110,7 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
     for i in tqdm(range(num_calls), disable=not progress, desc=f"explore {cfg.guidance.strategy}",
                   unit="call"):
         t0 = time.perf_counter()
-        wp, memory, info = step_policy(params, frames, memory, keys[i])
+        wp, memory, info = step_policy(params, frames, memory, keys[i], state if oracle else None)
         wp.block_until_ready()
         t1 = time.perf_counter()
         state = step_env(state, wp)

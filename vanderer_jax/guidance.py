@@ -18,6 +18,13 @@ The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share thi
   no_dp      Gaussian action candidates in normalised action space + CEM over actions
   nomad      the EfficientNet NoMaD policy on raw frames, first of `nomad_samples` samples
   grad       gradient ascent on a smooth novelty w.r.t. the noise mean, through DP, WM and VCM
+  oracle_wm  DIAGNOSTIC (privileged): as vanderer, but each candidate's future view is rendered by
+             the simulator at the candidate's planned end pose, then VAE-encoded
+  oracle_novelty  DIAGNOSTIC (privileged): as vanderer, but candidates are scored by geometric
+             novelty: distance of their true end point to the nearest visited position
+
+The oracles need the environment (static) and its state: `guided_step(..., env=env,
+env_state=state)`. They read the evaluation-only pose, so they are upper bounds, never methods.
 
 Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
 """
@@ -36,8 +43,7 @@ from vanderer_jax.config import Preset
 from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
 
-GUIDED_STRATEGIES = ("vanderer", "no_frm", "no_dp", "grad")  # persistent CEM distribution
-CANDIDATE_STRATEGIES = ("vanderer", "no_frm", "no_dp", "grad", "greedy", "rnd")  # use the WM
+ORACLES = ("oracle_wm", "oracle_novelty")
 
 
 class GuidanceParams(NamedTuple):
@@ -61,6 +67,8 @@ class Memory(NamedTuple):
     calls: jax.Array  # () int32, policy calls so far
     rnd_predictor: Any  # DP-RND predictor params (None otherwise)
     rnd_opt: Any  # its optax state
+    visited: Any = None  # oracle_novelty: (V, 2) visited positions ring buffer (None otherwise)
+    visited_valid: Any = None  # (V,) bool
 
 
 class StepInfo(NamedTuple):
@@ -92,7 +100,13 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         opt = _rnd_optimizer(cfg).init(pred)
     else:
         pred, opt = None, None
+    visited = visited_valid = None
+    if g.strategy == "oracle_novelty":
+        visited = jnp.zeros((g.visited_capacity, 2), jnp.float32)
+        visited_valid = jnp.zeros((g.visited_capacity,), bool)
     return Memory(
+        visited=visited,
+        visited_valid=visited_valid,
         database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
         valid=jnp.zeros((g.db_capacity,), bool),
         insert_at=jnp.zeros((), jnp.int32),
@@ -176,6 +190,25 @@ def soft_novelty(cfg: Preset, final_latents, memory: Memory):
     return -t * jax.nn.logsumexp(-dist / t, axis=1)
 
 
+def end_poses(pose, waypoints):
+    """World-frame poses [x, y, yaw] at the candidates' last waypoints (heading of the last segment)."""
+    x, y, yaw = pose[0], pose[1], pose[2]
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    last = waypoints[:, -1]
+    prev = waypoints[:, -2] if waypoints.shape[1] > 1 else jnp.zeros_like(last)
+    seg = last - prev
+    wx = x + c * last[:, 0] - s * last[:, 1]
+    wy = y + s * last[:, 0] + c * last[:, 1]
+    return jnp.stack([wx, wy, yaw + jnp.arctan2(seg[:, 1], seg[:, 0])], axis=-1)
+
+
+def geometric_novelty(points, visited, valid):
+    """Distance of each (N, 2) point to the nearest valid visited position; +inf if none."""
+    d2 = jnp.sum((points[:, None, :] - visited[None, :, :]) ** 2, axis=-1)
+    d2 = jnp.where(valid[None, :], d2, jnp.inf)
+    return jnp.sqrt(jnp.min(d2, axis=1))
+
+
 # --------------------------------------------------------------------------------------------
 # the guided step
 
@@ -209,9 +242,12 @@ def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
     return memory._replace(rnd_predictor=pred, rnd_opt=st)
 
 
-def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key):
+def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,
+                 env_state=None):
     g, pc = cfg.guidance, cfg.policy
     strategy = g.strategy
+    if strategy in ORACLES and (env is None or env_state is None):
+        raise ValueError(f"strategy {strategy!r} is a privileged diagnostic: pass env= and env_state=")
     n = _num_candidates(cfg)
     k_chain, k_iter, k_final, k_wm, k_final_chain = jax.random.split(key, 5)
     h_steps = pc.horizon
@@ -231,6 +267,10 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
 
     latents = encode_frames(params, cfg, frames)
     memory = _insert(memory, cfg, latents[-1])  # the current view is "visited" from now on
+    if strategy == "oracle_novelty":
+        slot = memory.calls % g.visited_capacity
+        memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
+                                 visited_valid=memory.visited_valid.at[slot].set(True))
     c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
     # Common random numbers: one fixed chain of per-step noises per candidate slot.
     chain = jax.random.normal(k_chain, (pc.num_diffusion_steps, n, h_steps, 2))
@@ -243,7 +283,16 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         return noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
 
     def evaluate(waypoints, k):
-        finals = imagine_final_latents(params, cfg, latents, waypoints, k)
+        if strategy == "oracle_novelty":
+            ends = end_poses(env_state.info["pose"], waypoints)
+            return geometric_novelty(ends[:, :2], memory.visited, memory.visited_valid)
+        if strategy == "oracle_wm":
+            ends = end_poses(env_state.info["pose"], waypoints)
+            town = env_state.info["town"]
+            rgb = jax.vmap(lambda p: env.render_pose(town, p))(ends)
+            finals = encode_frames(params, cfg, rgb)
+        else:
+            finals = imagine_final_latents(params, cfg, latents, waypoints, k)
         if strategy == "rnd":
             scores = rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals)
         else:
@@ -334,7 +383,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     return wp[0], memory._replace(cem=state, calls=calls), info
 
 
-guided_step = jax.jit(_guided_step, static_argnames=("cfg",))
+guided_step = jax.jit(_guided_step, static_argnames=("cfg", "env"))
 guided_step.__doc__ = """guided_step(params, cfg, frames, memory, key) -> (waypoints (H, 2), memory, info)
 
 frames: (T+1, S, S, 3) uint8, oldest first, the current frame last. Jitted; `cfg` is static.
@@ -343,18 +392,24 @@ Batch environments with `jax.vmap(guided_step, in_axes=(None, None, 0, 0, 0))`: 
 """
 
 
-def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False):
-    """A jitted step specialised to `cfg`: `step(params, frames, memory, key)`.
+def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, env=None):
+    """A jitted step specialised to `cfg`: `step(params, frames, memory, key, env_state=None)`.
 
     `donate=True` lets XLA reuse the memory's buffers in place (the caller must not reuse the
-    memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory
-    and key (params shared).
+    memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory,
+    key and env_state (params shared). `env` is needed by the oracle strategies only.
     """
-    fn = functools.partial(_guided_step, cfg=cfg)
-    fn = lambda params, frames, memory, key, _f=fn: _f(params, frames=frames, memory=memory, key=key)
+
+    def fn(params, frames, memory, key, env_state=None):
+        return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state)
+
     if batched:
-        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0))
+        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))
     return jax.jit(fn, donate_argnums=(2,) if donate else ())
+
+
+def needs_env(cfg: Preset) -> bool:
+    return cfg.guidance.strategy in ORACLES
 
 
 def validate_inputs(cfg: Preset, frames, memory: Memory | None = None) -> None:

@@ -1,0 +1,104 @@
+"""Exploration drivers and the `vanderer explore` CLI, on the tiny preset with random nets."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from vanderer_jax import explore, guidance, pretrained
+from vanderer_jax.cli import main as cli_main
+from vanderer_jax.config import get_preset
+from vanderer_jax.env import make_env
+
+TINY = get_preset("tiny").replace(guidance={"variance_threshold": 0.0}, env={"town": "town02"})
+CALLS = 3
+
+
+@pytest.fixture(scope="module")
+def setup():
+    params = pretrained.random_params(TINY, jax.random.key(0))
+    env = make_env("town02", TINY.env)
+    return params, env
+
+
+def test_scan_driver_matches_python_driver_and_is_deterministic(setup):
+    params, env = setup
+    key = jax.random.key(5)
+    s1, _, t1 = explore.run_episode_jit(params, TINY, env, key, CALLS)
+    s2, _, t2 = explore.run_episode_jit(params, TINY, env, key, CALLS)
+    np.testing.assert_array_equal(np.asarray(t1.positions), np.asarray(t2.positions))  # bit-identical
+    s3, t3, timing, _ = explore.explore(params, TINY, env, key, CALLS, progress=False)
+    np.testing.assert_allclose(np.asarray(t3.positions), np.asarray(t1.positions), atol=1e-3)
+    assert t1.positions.shape == (CALLS, TINY.env.substeps, 2)
+    assert t1.candidates.shape == (CALLS, TINY.guidance.num_candidates, TINY.policy.horizon, 2)
+    m = explore.summarize(s1, t1)
+    assert m["policy_calls"] == CALLS
+    assert m["path_length_m"] > 0 and m["area_m2"] > 0
+    assert timing["policy_call_s_median"] > 0
+
+
+def test_vmap_over_seeds_equals_single_runs(setup):
+    params, env = setup
+    keys = jax.random.split(jax.random.key(1), 2)
+    fn = jax.jit(jax.vmap(lambda k: explore.run_episode(params, TINY, env, k, 2)[2].positions))
+    batched = np.asarray(fn(keys))
+    for i in range(2):
+        single = np.asarray(explore.run_episode_jit(params, TINY, env, keys[i], 2)[2].positions)
+        np.testing.assert_allclose(batched[i], single, atol=1e-3)
+
+
+@pytest.mark.parametrize("strategy", ["oracle_wm", "oracle_novelty"])
+def test_oracle_strategies_run(setup, strategy):
+    params, env = setup
+    cfg = TINY.replace(guidance={"strategy": strategy})
+    _, memory, trace = explore.run_episode_jit(params, cfg, env, jax.random.key(0), 2)
+    assert np.all(np.isfinite(np.asarray(trace.waypoints)))
+    assert bool(np.asarray(trace.guided).any())  # the oracle knows the visited places from call 0
+    with pytest.raises(ValueError, match="privileged"):
+        guidance._guided_step(params, cfg, None, memory, jax.random.key(0))
+
+
+def test_geometric_novelty_and_end_poses():
+    wp = np.array([[[1.0, 0.0], [2.0, 0.0]], [[0.0, 1.0], [0.0, 2.0]]], np.float32)
+    ends = np.asarray(guidance.end_poses(np.array([10.0, 5.0, np.pi / 2], np.float32), wp))
+    np.testing.assert_allclose(ends[0], [10.0, 7.0, np.pi / 2], atol=1e-5)  # forward = +y
+    np.testing.assert_allclose(ends[1], [8.0, 5.0, np.pi], atol=1e-5)  # left = -x
+    visited = np.array([[10.0, 7.0], [0.0, 0.0]], np.float32)
+    d = np.asarray(guidance.geometric_novelty(ends[:, :2], visited, np.array([True, False])))
+    np.testing.assert_allclose(d, [0.0, np.hypot(2.0, 2.0)], atol=1e-5)
+    d = np.asarray(guidance.geometric_novelty(ends[:, :2], visited, np.array([False, False])))
+    assert np.all(np.isinf(d))
+
+
+def test_cli_explore_writes_a_run_and_refuses_to_overwrite(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    args = ["explore", "--town", "town02", "--method", "random", "--calls", "2", "--preset", "tiny",
+            "--random-init", "--out", out, "--no-progress"]
+    assert cli_main(args) == 0
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    for k in ("area_m2", "path_length_m", "apl_m", "pf_percent", "policy_calls", "policy_call_s_median"):
+        assert k in m
+    assert m["policy_calls"] == 2
+    traj = np.load(os.path.join(out, "trajectory.npz"))
+    assert traj["positions"].shape == (1 + 2 * TINY.env.substeps, 2)
+    assert os.path.getsize(os.path.join(out, "map.png")) > 1000
+    assert cli_main(args) == 2  # the folder holds a run
+    assert "overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad,msg", [(["--town", "town09"], "unknown town"),
+                                     (["--method", "magic"], "unknown method")])
+def test_cli_explore_bad_input(tmp_path, capsys, bad, msg):
+    args = ["explore", "--preset", "tiny", "--random-init", "--out", str(tmp_path / "x"), *bad]
+    assert cli_main(args) == 2
+    assert msg in capsys.readouterr().err
+
+
+def test_cli_explore_missing_weights_names_the_file(tmp_path, capsys):
+    args = ["explore", "--preset", "tiny", "--weights", str(tmp_path / "nothing"), "--out",
+            str(tmp_path / "y"), "--calls", "1"]
+    assert cli_main(args) == 2
+    err = capsys.readouterr().err
+    assert "nothing" in err and "not found" in err
