@@ -189,6 +189,7 @@ class GuidanceConfig:
     grad_lr: float = 0.3
     soft_temperature: float = 0.05  # soft-min/soft-top-k temperature for gradient guidance
     nomad_samples: int = 8
+    visited_capacity: int = 1024  # oracle_novelty: ring buffer of visited positions (one per call)
 
     def __post_init__(self):
         _check(self.strategy in STRATEGIES,
@@ -223,10 +224,15 @@ class EnvConfig:
     fog_distance: float = 120.0
     far_clip: float = 200.0
     render_k: int = 64  # nearest boxes considered per frame
+    max_accel: float = 3.0  # m/s^2, PID throttle limit
+    max_decel: float = 6.0  # m/s^2, PID brake limit
+    contact_boxes: int = 4  # nearest collision proxies given to MJX's narrow phase per step
+    num_start_poses: int = 128  # lane start poses per town that reset() draws from
 
     def __post_init__(self):
         _positive(self, "image_size", "fov_deg", "sim_dt", "substeps", "cruise_speed", "max_speed",
-                  "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k")
+                  "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k",
+                  "max_accel", "max_decel", "contact_boxes", "num_start_poses")
         _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")
 
 
