@@ -103,20 +103,28 @@ def test_policy_loss_decreases(params):
     assert losses[-1] < 0.5 * losses[0], losses
 
 
-def test_nomad_sample_and_loss():
+@pytest.fixture(scope="module")
+def nomad_setup():
     cfg = TINY.nomad
     params = policy.init_nomad(jax.random.key(0), cfg)
     s = cfg.image_size
     frames = jax.random.randint(jax.random.key(1), (2, cfg.context_frames, s, s, 3), 0, 256).astype(jnp.uint8)
+    return cfg, params, frames
+
+
+def test_nomad_loss(nomad_setup):
+    cfg, params, frames = nomad_setup
     acts = jnp.tanh(jax.random.normal(jax.random.key(2), (2, cfg.horizon, 2)))
+    loss, _ = jit_fast_compile(lambda p, fr, a, k: policy.nomad_loss(p, cfg, fr, a, k))(
+        params, frames, acts, jax.random.key(3))
+    assert np.isfinite(float(loss))
 
-    @jit_fast_compile
-    def run(p, fr, a, k):
-        loss, _ = policy.nomad_loss(p, cfg, fr, a, k)
-        wp = policy.sample_actions_nomad(p, cfg, fr[0], jax.random.normal(k, (cfg.num_samples, cfg.horizon, 2)), k)
-        return loss, wp
 
-    loss, wp = run(params, frames, acts, jax.random.key(3))
-    assert np.isfinite(float(loss)) and wp.shape == (cfg.num_samples, cfg.horizon, 2)
+def test_nomad_sample(nomad_setup):
+    cfg, params, frames = nomad_setup
+    noise = jax.random.normal(jax.random.key(4), (cfg.num_samples, cfg.horizon, 2))
+    wp = jit_fast_compile(lambda p, fr, n, k: policy.sample_actions_nomad(p, cfg, fr, n, k))(
+        params, frames[0], noise, jax.random.key(5))
+    assert wp.shape == (cfg.num_samples, cfg.horizon, 2) and bool(jnp.all(jnp.isfinite(wp)))
     with pytest.raises(ValueError, match="frames"):
         policy.encode_context_nomad(params, cfg, frames[0, :3])

@@ -155,9 +155,7 @@ def jit_fast_compile(fn, **jit_kwargs):
     def call(*args, **kwargs):
         try:
             return fast(*args, **kwargs)
-        except Exception as e:  # noqa: BLE001 - an XLA build that rejects the options
-            if "option" not in str(e).lower():
-                raise
-            return plain(*args, **kwargs)
+        except Exception:  # noqa: BLE001 - e.g. an XLA build that rejects the options: compile plainly;
+            return plain(*args, **kwargs)  # a genuine error in `fn` is raised again from here
 
     return call
