@@ -114,8 +114,14 @@ def test_step_matches_numpy_every_t(t):
 def test_step_at_t0_is_clipped_x0_exactly():
     s = ddpm.make_schedule(10)
     x, eps, z = _rand(1, (16, 8, 2), 2.0), _rand(2, (16, 8, 2)), _rand(3, (16, 8, 2)) * 100
-    out = ddpm.step(s, eps, 0, x, z)
-    np.testing.assert_array_equal(out, ddpm.predict_x0(s, eps, 0, x, clip_sample=True))
+
+    @jax.jit  # one program: x0 coefficient 1.0 and x_t coefficient 0.0 exactly, no noise
+    def both(x, eps, z):
+        return ddpm.step(s, eps, 0, x, z), ddpm.predict_x0(s, eps, 0, x, clip_sample=True)
+
+    out, x0 = both(x, eps, z)
+    assert float(s.posterior_x0_coef[0]) == 1.0 and float(s.posterior_xt_coef[0]) == 0.0
+    np.testing.assert_array_equal(out, x0)
     assert float(jnp.abs(out).max()) <= 1.0
 
 
@@ -136,6 +142,8 @@ def test_step_shape_errors():
         ddpm.step(s, jnp.zeros((2, 8)), 3, x, x)
     with pytest.raises(ValueError, match="integer"):
         ddpm.step(s, x, 3.0, x, x)
+    with pytest.raises(ValueError, match=r"in \[0, 9\]"):
+        ddpm.step(s, x, 10, x, x)
 
 
 # ---------------------------------------------------------------- whole chains

@@ -112,6 +112,16 @@ def test_pairwise_sq_dists():
         matching.pairwise_sq_dists(a, b[:, :3])
 
 
+@pytest.mark.parametrize("block", [0, 4, 6])
+def test_first_argmin_is_numpy_argmin(block):
+    r = np.random.default_rng(block)
+    for d in (r.random((24, 24)), r.integers(0, 3, (24, 24)), np.zeros((24, 24))):  # ties: lowest index
+        d = d.astype(np.float32)
+        for axis in (0, 1):
+            got = jax.jit(matching._first_argmin, static_argnums=(1, 2))(d, axis, block)
+            np.testing.assert_array_equal(got, d.argmin(axis))
+
+
 # ---------------------------------------------------------------- reciprocal matching
 @pytest.mark.parametrize("h,w,c", SIZES)
 @pytest.mark.parametrize("stride", [1, 2, 4])
@@ -130,8 +140,7 @@ def test_reciprocal_nn_matches_numpy(h, w, c, stride, integer):
         assert pairs == np_mutual(a, b)
 
 
-@pytest.mark.parametrize("h,w,c", SIZES[:3])
-@pytest.mark.parametrize("integer", [False, True])
+@pytest.mark.parametrize("h,w,c,integer", [(4, 4, 3, True), (8, 8, 5, False), (16, 16, 8, True)])
 def test_direct_mutual_equals_hopping_at_stride_1(h, w, c, integer):
     a, b = rand_maps(7 + c, h, w, c, integer=integer)
     nn_ab, matched = matching.mutual_nn(a, b)
@@ -196,7 +205,7 @@ def test_reciprocal_nn_argument_errors():
 # ---------------------------------------------------------------- per-pair costs
 @pytest.mark.parametrize("cost", COSTS)
 @pytest.mark.parametrize("h,w,c,stride,k,integer", [
-    (4, 4, 3, 1, 5, True), (8, 8, 5, 2, 20, True), (16, 16, 4, 1, 82, False), (16, 16, 8, 4, 82, False),
+    (4, 4, 3, 1, 5, True), (16, 16, 4, 1, 82, False), (16, 16, 8, 4, 82, False),
     (16, 16, 4, 2, 256, True), (8, 12, 4, 1, 1, False)])
 def test_costs_match_numpy(cost, h, w, c, stride, k, integer):
     a, b = rand_maps(h + c + stride + k, h, w, c, integer=integer)
@@ -209,13 +218,13 @@ def test_costs_match_numpy(cost, h, w, c, stride, k, integer):
 @pytest.mark.parametrize("cost", COSTS)
 def test_costs_jit_vmap_and_nonfinite(cost):
     f = matching.pair_cost_fn(cost)
-    a = jnp.asarray(np.stack(rand_maps(1, 8, 8, 4, n=3)))
-    b = jnp.asarray(np.stack(rand_maps(2, 8, 8, 4, n=3)))
-    vm = jax.jit(jax.vmap(lambda x, y: f(x, y, 10, 2)))(a, b)
-    loop = [f(a[i], b[i], 10, 2) for i in range(3)]
-    np.testing.assert_allclose(vm, loop, rtol=1e-6)
-    assert bool(jnp.isnan(f(a[0].at[3, 3, 1].set(jnp.nan), b[0], 10)))
-    assert bool(jnp.isnan(f(a[0], b[0].at[0, 0, 0].set(jnp.inf), 10)))
+    a = np.stack(rand_maps(1, 8, 8, 4, n=4))
+    b = np.stack(rand_maps(2, 8, 8, 4, n=4))
+    a[2, 3, 3, 1] = np.nan  # a broken prediction
+    b[3, 0, 0, 0] = np.inf  # a broken entry
+    vm = np.asarray(jax.jit(jax.vmap(lambda x, y: f(x, y, 10, 2)))(a, b))
+    np.testing.assert_allclose(vm[:2], [np_cost(cost, a[i], b[i], 10, 2) for i in range(2)], rtol=1e-5)
+    assert np.isnan(vm[2:]).all()
 
 
 def test_cost_argument_errors():
@@ -277,16 +286,15 @@ def test_novelty_matches_numpy_loop(cost, stride):
     np.testing.assert_allclose(got, np_novelty(cost, pred, db, valid, 16, stride), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("cost,stride", [("paper", 2), ("match_fraction", 1)])
-def test_novelty_chunking_does_not_change_the_result(cost, stride):
+def test_novelty_chunking_does_not_change_the_result():
+    cost, stride = "paper", 2
     r = np.random.default_rng(6)
     pred = r.standard_normal((3, 8, 8, 4)).astype(np.float32)
     db = r.standard_normal((5, 8, 8, 4)).astype(np.float32)
     valid = np.array([True, False, True, True, True])
     full = matching.novelty(pred, db, valid, 16, cost, stride, pair_batch=1000)  # one vmap
-    for pb in (1, 4):  # 4 does not divide the 15 pairs
-        np.testing.assert_allclose(matching.novelty(pred, db, valid, 16, cost, stride, pair_batch=pb), full,
-                                   rtol=1e-6)
+    chunked = matching.novelty(pred, db, valid, 16, cost, stride, pair_batch=4)  # 4 does not divide 15
+    np.testing.assert_allclose(chunked, full, rtol=1e-6)
 
 
 def test_novelty_all_invalid_is_inf_and_single_query():

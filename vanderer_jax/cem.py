@@ -8,6 +8,7 @@ Everything is plain jnp with static `n` / `top_r`, so it jits and vmaps over env
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -41,7 +42,12 @@ def sample(state: CEMState, key: jax.Array, n: int) -> jax.Array:
     dim = _check_state(state)
     if not (isinstance(n, (int, np.integer)) and n >= 1):
         raise ValueError(f"n must be an int >= 1, got {n!r}")
-    z = jax.random.normal(key, (n, dim), state.mean.dtype)
+    return _sample(state, key, int(n))
+
+
+@partial(jax.jit, static_argnames="n")
+def _sample(state: CEMState, key: jax.Array, n: int) -> jax.Array:
+    z = jax.random.normal(key, (n,) + state.mean.shape, state.mean.dtype)
     return state.mean + state.std * z
 
 
@@ -58,9 +64,13 @@ def update(state: CEMState, samples: jax.Array, scores: jax.Array, top_r: int, m
         raise ValueError(f"scores must be ({n},), one per sample, got {jnp.shape(scores)}")
     if not (isinstance(top_r, (int, np.integer)) and 1 <= top_r <= n):
         raise ValueError(f"top_r must be an int in [1, n={n}], got {top_r!r}")
-    if not min_std >= 0:
+    if isinstance(min_std, (int, float)) and not min_std >= 0:
         raise ValueError(f"min_std must be >= 0, got {min_std!r}")
+    return _update(state, samples, scores, int(top_r), min_std)
 
+
+@partial(jax.jit, static_argnames="top_r")
+def _update(state: CEMState, samples: jax.Array, scores: jax.Array, top_r: int, min_std) -> CEMState:
     finite = jnp.isfinite(scores)
     s = jnp.where(finite, scores, -jnp.inf)
     _, idx = jax.lax.top_k(s, top_r)

@@ -11,6 +11,7 @@ and a whole reverse chain is one `lax.scan`.
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
@@ -93,20 +94,28 @@ def _per_sample(table: jax.Array, t, x: jax.Array) -> jax.Array:
     return v.reshape(v.shape + (1,) * (x.ndim - v.ndim))
 
 
-def _check_timesteps(t, x, name: str = "timestep") -> None:
+def _check_timesteps(t, x, name: str = "timestep", num_timesteps: int | None = None) -> None:
     nd = jnp.ndim(t)
     if nd > 1 or (nd == 1 and (x.ndim == 0 or jnp.shape(t)[0] != x.shape[0])):
         raise ValueError(f"{name} must be a scalar or a (B,) vector over the leading dim of the "
                          f"sample {x.shape}, got shape {jnp.shape(t)}")
     if not jnp.issubdtype(jnp.result_type(t), jnp.integer):
         raise ValueError(f"{name} must be an integer, got dtype {jnp.result_type(t)}")
+    if num_timesteps is not None and isinstance(t, (int, np.integer, np.ndarray)):  # concrete values only
+        if np.any(np.asarray(t) < 0) or np.any(np.asarray(t) >= num_timesteps):
+            raise ValueError(f"{name} must be in [0, {num_timesteps - 1}], got {t}")
 
 
 def add_noise(schedule: Schedule, original: jax.Array, noise: jax.Array, timesteps) -> jax.Array:
     """q(x_t | x_0): sqrt(ab_t) x0 + sqrt(1 - ab_t) noise (the forward process used in training)."""
     if original.shape != noise.shape:
         raise ValueError(f"original {original.shape} and noise {noise.shape} must have one shape")
-    _check_timesteps(timesteps, original, "timesteps")
+    _check_timesteps(timesteps, original, "timesteps", schedule.num_train_timesteps)
+    return _add_noise(schedule, original, noise, timesteps)
+
+
+@jax.jit
+def _add_noise(schedule, original, noise, timesteps):
     return (_per_sample(schedule.sqrt_alphas_cumprod, timesteps, original) * original
             + _per_sample(schedule.sqrt_one_minus_alphas_cumprod, timesteps, original) * noise)
 
@@ -127,7 +136,12 @@ def step(schedule: Schedule, model_output: jax.Array, timestep, sample: jax.Arra
     if model_output.shape != sample.shape or noise.shape != sample.shape:
         raise ValueError(f"model_output {model_output.shape}, sample {sample.shape} and noise "
                          f"{noise.shape} must have one shape")
-    _check_timesteps(timestep, sample)
+    _check_timesteps(timestep, sample, num_timesteps=schedule.num_train_timesteps)
+    return _step(schedule, model_output, timestep, sample, noise, clip_sample)
+
+
+@partial(jax.jit, static_argnames="clip_sample")
+def _step(schedule, model_output, timestep, sample, noise, clip_sample):
     x0 = predict_x0(schedule, model_output, timestep, sample, clip_sample)
     mean = (_per_sample(schedule.posterior_x0_coef, timestep, sample) * x0
             + _per_sample(schedule.posterior_xt_coef, timestep, sample) * sample)

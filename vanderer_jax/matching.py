@@ -75,7 +75,8 @@ def _check_cost(cost) -> None:
 def pairwise_sq_dists(a: jax.Array, b: jax.Array) -> jax.Array:
     """Squared Euclidean distances (..., P, Q) of (..., P, C) and (..., Q, C) in matmul form
     ||a||^2 + ||b||^2 - 2 a.b (one GEMM instead of a P x Q x C difference tensor), clamped at 0
-    against cancellation. Full-precision matmul: TF32 on GPUs would flip nearest neighbours."""
+    against cancellation. The matmul runs at full float32 precision: TF32 (a GPU default) would
+    perturb distances by ~1e-3 relative and flip close nearest neighbours."""
     if jnp.ndim(a) < 2 or jnp.ndim(b) < 2 or a.shape[-1] != b.shape[-1]:
         raise ValueError(f"a (..., P, C) and b (..., Q, C) need one C, got {jnp.shape(a)} and {jnp.shape(b)}")
     aa = jnp.sum(a * a, axis=-1)[..., :, None]
@@ -104,24 +105,45 @@ def _flat(x: jax.Array) -> jax.Array:
     return x.reshape(-1, x.shape[-1])
 
 
-def _first_argmin(d: jax.Array, axis: int) -> jax.Array:
-    """argmin with lowest-index tie-breaking, as two plain min-reductions (the minimum, then the
-    smallest index attaining it): XLA vectorises these, while its argmin (a variadic
-    reduction) runs ~3x slower on CPU. `d` must be materialised (see `_nn`) so that both passes
-    see bitwise the same values."""
+def _first_equal(x: jax.Array, m: jax.Array, axis: int) -> jax.Array:
+    """Smallest index along `axis` where x == m (m broadcast), as a plain min-reduction."""
+    n = x.shape[axis]
+    idx = jnp.arange(n, dtype=jnp.float32).reshape((n,) + (1,) * (x.ndim - 1 - axis))  # exact < 2**24
+    return jnp.min(jnp.where(x == m, idx, float(n)), axis=axis).astype(jnp.int32)
+
+
+def _first_argmin(d: jax.Array, axis: int, block: int) -> jax.Array:
+    """argmin of a 2-d `d` along axis 0 or 1 with lowest-index tie-breaking, hierarchically: the
+    minimum of each block of `block` consecutive entries (one full min pass), the first block
+    attaining the overall minimum, then the first entry of that block attaining it. XLA's own
+    argmin (a variadic reduction) is ~3x slower on CPU. `d` must be materialised (see `_nn`) so
+    every pass sees bitwise the same values."""
     n = d.shape[axis]
-    m = jnp.min(d, axis=axis, keepdims=True)
-    idx = jnp.arange(n, dtype=jnp.float32).reshape((n, 1) if axis == 0 else (n,))  # exact below 2**24
-    return jnp.min(jnp.where(d == m, idx, float(n)), axis=axis).astype(jnp.int32)
+    if block <= 1 or n % block:
+        return _first_equal(d, jnp.min(d, axis=axis, keepdims=True), axis)
+    if axis == 1:
+        blocks = d.reshape(d.shape[0], n // block, block)
+        bmin = jnp.min(blocks, axis=2)  # (P, nb)
+        m = jnp.min(bmin, axis=1, keepdims=True)
+        blk = _first_equal(bmin, m, 1)
+        vals = jnp.take_along_axis(blocks, blk[:, None, None], axis=1)[:, 0, :]  # (P, block)
+        return blk * block + _first_equal(vals, m, 1)
+    blocks = d.reshape(n // block, block, d.shape[1])
+    bmin = jnp.min(blocks, axis=1)  # (nb, Q)
+    m = jnp.min(bmin, axis=0, keepdims=True)
+    blk = _first_equal(bmin, m, 0)
+    vals = jnp.take_along_axis(blocks, blk[None, None, :], axis=0)[0]  # (block, Q)
+    return blk * block + _first_equal(vals, m, 0)
 
 
-def _nn(a: jax.Array, b: jax.Array, both: bool = True):
-    """Nearest neighbours both ways from one distance matrix: (nn_ab (P,), nn_ba (Q,) or None)."""
-    # the barrier keeps XLA from re-deriving d inside each reduction: the "d == min" test needs
-    # the very values the min was taken over
+def _nn(a: jax.Array, b: jax.Array, both: bool = True, block: int = 0):
+    """Nearest neighbours both ways from one distance matrix: (nn_ab (P,), nn_ba (Q,) or None).
+    `block`: a divisor of P and Q for the hierarchical argmin (the map width)."""
+    # the barrier keeps XLA from re-deriving d inside each reduction: the "d == min" tests need
+    # the very values the minima were taken over
     d = lax.optimization_barrier(_sq_dists_nn(a, b))
-    nn_ab = _first_argmin(d, 1)
-    nn_ba = _first_argmin(d, 0) if both else None
+    nn_ab = _first_argmin(d, 1, block)
+    nn_ba = _first_argmin(d, 0, block) if both else None
     return nn_ab, nn_ba
 
 
@@ -176,14 +198,14 @@ def mutual_nn(a: jax.Array, b: jax.Array):
 
 @jax.jit
 def _mutual_nn(a, b):
-    nn_ab, nn_ba = _nn(_flat(a), _flat(b))
+    nn_ab, nn_ba = _nn(_flat(a), _flat(b), block=a.shape[1])
     return nn_ab, nn_ba[nn_ab] == jnp.arange(nn_ab.shape[0], dtype=jnp.int32)
 
 
 @partial(jax.jit, static_argnames=("stride", "max_iter"))
 def _reciprocal_nn(a, b, stride: int, max_iter: int):
     h, w, _ = a.shape
-    nn_ab, nn_ba = _nn(_flat(a), _flat(b))
+    nn_ab, nn_ba = _nn(_flat(a), _flat(b), block=w)
     xy1, xy2, conv = _hop(nn_ab, nn_ba, _seeds(h, w, stride), max_iter)
     return _dedup_sorted(xy1, xy2, conv, h * w)
 
@@ -213,7 +235,7 @@ def _query_matches(a, b, stride: int, max_iter: int = 10):
     when matched (a converged pair is mutual)."""
     h, w, _ = a.shape
     af, bf = _flat(a), _flat(b)
-    nn_ab, nn_ba = _nn(af, bf)
+    nn_ab, nn_ba = _nn(af, bf, block=w)
     P = h * w
     if stride == 1:
         matched = nn_ba[nn_ab] == jnp.arange(P, dtype=jnp.int32)
@@ -224,18 +246,35 @@ def _query_matches(a, b, stride: int, max_iter: int = 10):
 
 
 def _top_k_mean(values, mask, k: int):
-    """Mean of the k largest values where mask (of all of them when fewer than k); 0 if none."""
-    top, _ = lax.top_k(jnp.where(mask, values, -jnp.inf), k)
+    """Mean of the k largest of the non-negative `values` where mask (of all of them when fewer
+    than k are masked in; 0 if none).
+
+    Not `lax.top_k`, which costs ~40 us per 256 values on CPU (more than the matching): the n-th
+    largest value t is found exactly by bisection on the float bit patterns (monotone for
+    values >= 0; 31 rounds of compare-and-count), then mean = (sum of values > t + ties at t) / n.
+    """
+    bits = jnp.where(mask, lax.bitcast_convert_type(values, jnp.int32), -1)
     n = jnp.minimum(jnp.sum(mask), k)
-    return jnp.sum(jnp.where(jnp.arange(k) < n, top, 0.0)) / jnp.maximum(n, 1).astype(values.dtype)
+
+    def halve(_, lo_hi):  # invariant: count(bits >= lo) >= n > count(bits >= hi)
+        lo, hi = lo_hi
+        mid = lo + (hi - lo) // 2
+        ok = jnp.sum(bits >= mid) >= n
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo, _ = lax.fori_loop(0, 31, halve, (jnp.int32(0), jnp.int32(0x7F800001)))  # up to +inf
+    t = lax.bitcast_convert_type(lo, values.dtype)
+    above = bits > lo
+    ties = n - jnp.sum(above)
+    total = jnp.sum(jnp.where(above, values, 0.0)) + jnp.where(ties > 0, ties * t, 0.0)
+    return total / jnp.maximum(n, 1).astype(values.dtype)
 
 
 def _paper_from(matched, nn_d, k: int):
     # no pair matched (possible only for stride > 1: with stride 1 the globally closest pair is
     # always mutual): every query patch at its NN distance, i.e. the "unmatched_far" value, so
     # that a map with nothing in common is not scored as close
-    everything = jnp.ones_like(matched)
-    return jnp.where(jnp.any(matched), _top_k_mean(nn_d, matched, k), _top_k_mean(nn_d, everything, k))
+    return _top_k_mean(nn_d, matched | ~jnp.any(matched), k)
 
 
 def _finite_or_nan(cost, a, b):
@@ -261,7 +300,7 @@ def _unmatched_far(a, b, top_k: int, stride: int):
     # pair's distance *is* the query's NN distance, so no matching is needed (stride is moot)
     del stride
     af, bf = _flat(a), _flat(b)
-    nn_ab, _ = _nn(af, bf, both=False)
+    nn_ab, _ = _nn(af, bf, both=False, block=a.shape[1])
     d = _nn_dist(af, bf, nn_ab)
     return _finite_or_nan(_top_k_mean(d, jnp.ones(d.shape, bool), top_k), a, b)
 
@@ -290,7 +329,7 @@ def _public(cost: str, doc: str):
 
     a, b: latent maps (h, w, c), a the query; top_k in [1, h*w]; stride: seed grid of the
     reciprocal matching (1 = every patch, exact mutual-NN set). Returns a float scalar, NaN if
-    an input is non-finite. Plain jnp: jit- and vmap-able (top_k and stride static)."""
+    an input is non-finite. Jitted (top_k and stride static); vmap-able, callable in a jit."""
     return pair_cost
 
 
@@ -366,6 +405,8 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
     if jnp.ndim(database) != 4 or database.shape[1:] != pred.shape[-3:]:
         raise ValueError(f"database must be (M, {', '.join(map(str, pred.shape[-3:]))}) to match pred "
                          f"{pred.shape}, got {jnp.shape(database)}")
+    if int(np.prod(pred.shape[:-3], dtype=np.int64)) < 1:
+        raise ValueError(f"pred holds no candidate: shape {pred.shape}")
     M = database.shape[0]
     if M < 1:
         raise ValueError("database needs at least one entry (mark unused slots invalid instead)")
@@ -375,7 +416,7 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
     h, w, c = database.shape[1:]
     _check_top_k(top_k, h * w)
     _check_stride(stride, shape=(h, w))
-    n_pairs = max(1, int(np.prod(pred.shape[:-3], dtype=np.int64)) * M)
+    n_pairs = int(np.prod(pred.shape[:-3], dtype=np.int64)) * M
     if pair_batch is None:
         pair_batch = default_pair_batch(cost, h, w, c)
     elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
