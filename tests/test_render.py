@@ -126,10 +126,28 @@ def test_jit_vmap_dtype_shape(world, town):
     assert np.all(np.asarray(ids)[:, -1] >= 0)
 
 
+def test_vmap_over_stacked_worlds(world):
+    """A batch of (town, pose) pairs -- the worlds stacked as a batched pytree -- renders each
+    frame as the single-camera call does (the CPU vmap rule runs frames one after another)."""
+    t2 = towns.get_town("town02")
+    w2 = render.world_from_town(t2)
+    worlds = jax.tree.map(lambda a, b: jnp.stack([a, b]), world, w2)
+    poses = jnp.asarray(np.stack([towns.get_town("town01").start_poses(0, 1)[0], t2.start_poses(0, 1)[0]]))
+    cams, yaws = jax.vmap(lambda q: render.camera_from_pose(q, CFG))(poses)
+    f = jax.jit(jax.vmap(lambda w, c, y: render.render_rgb(w, c, y, CFG)))
+    imgs = np.asarray(f(worlds, cams, yaws))
+    g = jax.jit(lambda w, c, y: render.render_rgb(w, c, y, CFG))
+    np.testing.assert_array_equal(imgs[0], np.asarray(g(world, cams[0], yaws[0])))
+    np.testing.assert_array_equal(imgs[1], np.asarray(g(w2, cams[1], yaws[1])))
+    # nested vmap (towns x poses) also works
+    h = jax.jit(jax.vmap(jax.vmap(lambda c, y: render.render_rgb(world, c, y, CFG))))
+    assert h(cams[None], yaws[None]).shape == (1, 2, 32, 32, 3)
+
+
 def test_image_content(world, town):
     """The ego view shows sky (blue-ish top), road (grey bottom) and more than a few colours."""
     cfg = EnvConfig(image_size=64)
-    img = np.asarray(render.render_pose(world, town.start_poses(2, 1)[0], cfg)).astype(int)
+    img = np.asarray(jax.jit(lambda p: render.render_pose(world, p, cfg))(town.start_poses(2, 1)[0])).astype(int)
     assert img[0, :, 2].mean() > img[0, :, 0].mean()  # sky: more blue than red
     bottom = img[-4:, 20:44]
     assert np.abs(bottom - bottom.mean(-1, keepdims=True)).max() < 40  # asphalt is grey

@@ -21,6 +21,7 @@ for those rays with the car body excluded.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -99,14 +100,6 @@ def camera_rays(cfg: EnvConfig) -> np.ndarray:
     return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
 
-def _world_rays(cam_yaw, cfg: EnvConfig):
-    d = jnp.asarray(camera_rays(cfg))
-    c, s = jnp.cos(cam_yaw), jnp.sin(cam_yaw)
-    dx = c * d[:, 0] - s * d[:, 1]
-    dy = s * d[:, 0] + c * d[:, 1]
-    return dx, dy, d[:, 2]
-
-
 def _select(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool):
     """Indices (K,) of the boxes to test and their validity (K,)."""
     M = world.box_center.shape[0]
@@ -131,37 +124,89 @@ def _select(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool):
     return idx, ok[idx]
 
 
+def _column_geometry(cfg: EnvConfig):
+    """Per image column: camera-frame horizontal direction (S, 2), unit; per pixel: slope (S*S,)
+    of the ray (rise per metre of horizontal travel) and the ray length per horizontal metre."""
+    S = cfg.image_size
+    tan = math.tan(math.radians(cfg.fov_deg) / 2)
+    c = (np.arange(S) + 0.5) / S * 2 - 1
+    u = c * tan  # right, per column
+    v = -c * tan  # up, per row (row 0 = top)
+    hn = np.sqrt(1.0 + u * u)
+    hdir = np.stack([1.0 / hn, -u / hn], 1)  # (S, 2): forward, left
+    slope = (v[:, None] / hn[None, :]).reshape(-1)  # (S*S,) row-major
+    stretch = np.sqrt(1.0 + slope * slope)
+    return hdir.astype(np.float32), slope.astype(np.float32), stretch.astype(np.float32)
+
+
 def _trace(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool):
-    """Nearest hit per ray: t (P,), box slot (P,) into world arrays, is_box (P,), ray dirs."""
-    dx, dy, dz = _world_rays(cam_yaw, cfg)
+    """Nearest hit per ray: t (P,), box slot (P,) into world arrays, is_box (P,), ray dirs.
+
+    Every box stands upright (yaw only) and the camera is level, so the rays of one image column
+    share their horizontal direction: the x/y slabs are solved once per (column, box) and each
+    pixel only intersects that horizontal interval with its z slab (no divisions per pixel-box).
+    Distances are measured along the ground ("horizontal metres") and converted at the end.
+    """
+    S = cfg.image_size
+    hdir, slope, stretch = _column_geometry(cfg)
+    cy, sy = jnp.cos(cam_yaw), jnp.sin(cam_yaw)
+    hx = cy * hdir[:, 0] - sy * hdir[:, 1]  # (S,) world horizontal direction per column
+    hy = sy * hdir[:, 0] + cy * hdir[:, 1]
     idx, ok = _select(world, cam_pos, cam_yaw, cfg, cull)
     c, s = world.box_cos[idx], world.box_sin[idx]
     h = world.box_half[idx]
-    rel = cam_pos[None, :] - world.box_center[idx]
-    ox = c * rel[:, 0] + s * rel[:, 1]
-    oy = -s * rel[:, 0] + c * rel[:, 1]
-    oz = rel[:, 2]
-    # ray directions in each box frame (P, K); z is shared
-    ldx = c[None, :] * dx[:, None] + s[None, :] * dy[:, None]
-    ldy = -s[None, :] * dx[:, None] + c[None, :] * dy[:, None]
+    ctr = world.box_center[idx]
+    rx, ry = cam_pos[0] - ctr[:, 0], cam_pos[1] - ctr[:, 1]
+    ox = c * rx + s * ry  # camera in each box frame (K,)
+    oy = -s * rx + c * ry
 
     def inv(v):
-        return 1.0 / jnp.where(jnp.abs(v) < 1e-12, 1e-12, v)
+        return 1.0 / jnp.where(jnp.abs(v) < 1e-12, jnp.where(v < 0, -1e-12, 1e-12), v)
 
-    ix, iy, iz = inv(ldx), inv(ldy), inv(dz)[:, None]
+    # horizontal slabs per (column, box)
+    ldx = c[None, :] * hx[:, None] + s[None, :] * hy[:, None]  # (S, K)
+    ldy = -s[None, :] * hx[:, None] + c[None, :] * hy[:, None]
+    ix, iy = inv(ldx), inv(ldy)
     ax, bx = (-h[:, 0] - ox) * ix, (h[:, 0] - ox) * ix
     ay, by = (-h[:, 1] - oy) * iy, (h[:, 1] - oy) * iy
-    az, bz = (-h[:, 2] - oz) * iz, (h[:, 2] - oz) * iz
-    tnear = jnp.maximum(jnp.maximum(jnp.minimum(ax, bx), jnp.minimum(ay, by)), jnp.minimum(az, bz))
-    tfar = jnp.minimum(jnp.minimum(jnp.maximum(ax, bx), jnp.maximum(ay, by)), jnp.maximum(az, bz))
-    hit = (tnear <= tfar) & (tnear > 0.0) & ok[None, :]
-    t = jnp.where(hit, tnear, jnp.inf)
-    k = jnp.argmin(t, axis=1)
-    tb = jnp.take_along_axis(t, k[:, None], 1)[:, 0]
-    tg = jnp.where(dz < 0, -cam_pos[2] / jnp.where(dz < 0, dz, -1.0), jnp.inf)
-    is_box = tb < tg
-    t_hit = jnp.minimum(tb, tg)
+    hn = jnp.maximum(jnp.minimum(ax, bx), jnp.minimum(ay, by))  # (S, K)
+    hf = jnp.minimum(jnp.maximum(ax, bx), jnp.maximum(ay, by))
+    hf = jnp.where(ok[None, :], hf, -jnp.inf)  # unselected slots never hit
+    # vertical slab per (pixel, box): z(s) = cam_z + slope * s
+    im = jnp.asarray(inv(jnp.asarray(slope))).reshape(S, S)  # (rows, cols)
+    z0 = ctr[:, 2] - h[:, 2] - cam_pos[2]  # (K,)
+    z1 = ctr[:, 2] + h[:, 2] - cam_pos[2]
+    a = z0[None, None, :] * im[:, :, None]  # (S, S, K)
+    b = z1[None, None, :] * im[:, :, None]
+    near = jnp.maximum(hn[None, :, :], jnp.minimum(a, b))
+    far = jnp.minimum(hf[None, :, :], jnp.maximum(a, b))
+    sb = jnp.where((near <= far) & (near > 0.0), near, jnp.inf)
+    # Nearest slot per pixel in ONE fused integer min-reduce: positive floats order like their
+    # bit patterns, so the slot index goes into the low mantissa bits. (XLA:CPU's variadic
+    # argmin is ~10x slower, and min-then-compare must keep the (pixels, K) array in memory,
+    # which made batches memory-bound.) The distance is then recomputed exactly for that slot.
+    K = sb.shape[-1]
+    nbits = max(1, int(math.ceil(math.log2(K))))
+    low = (1 << nbits) - 1
+    packed = (jax.lax.bitcast_convert_type(sb, jnp.int32) & ~low) | jnp.arange(K, dtype=jnp.int32)
+    best = jnp.min(packed, axis=-1).reshape(-1)  # (P,)
+    k = best & low
+    col = jnp.broadcast_to(jnp.arange(S)[None, :], (S, S)).reshape(-1)
+    a_k = z0[k] * im.reshape(-1)
+    b_k = z1[k] * im.reshape(-1)
+    near_k = jnp.maximum(hn[col, k], jnp.minimum(a_k, b_k))
+    far_k = jnp.minimum(hf[col, k], jnp.maximum(a_k, b_k))
+    sbox = jnp.where((near_k <= far_k) & (near_k > 0.0), near_k, jnp.inf)
+    sl = jnp.asarray(slope)
+    sg = jnp.where(sl < 0, -cam_pos[2] / jnp.where(sl < 0, sl, -1.0), jnp.inf)
+    is_box = sbox < sg
+    t_hit = jnp.minimum(sbox, sg) * jnp.asarray(stretch)
     t_hit = jnp.where(t_hit < cfg.far_clip, t_hit, jnp.inf)
+    # unit ray directions (P,), row-major
+    st = jnp.asarray(stretch)
+    dx = jnp.broadcast_to(hx[None, :], (S, S)).reshape(-1) / st
+    dy = jnp.broadcast_to(hy[None, :], (S, S)).reshape(-1) / st
+    dz = sl / st
     return t_hit, idx[k], is_box, (dx, dy, dz)
 
 
@@ -181,11 +226,49 @@ def render_depth_ids(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool 
     """(depth (S, S) float32 metres along the unit ray, +inf for none; geom_id (S, S) int32, -1
     for sky). cull=False tests every box (slow, exact, for checks)."""
     cam_pos, cam_yaw = _check(world, cam_pos, cam_yaw, cfg)
+    return _batched(_depth_ids_impl, cfg, bool(cull))(world, cam_pos, cam_yaw)
+
+
+def _depth_ids_impl(world, cam_pos, cam_yaw, cfg, cull):
     S = cfg.image_size
     t, slot, is_box, _ = _trace(world, cam_pos, cam_yaw, cfg, cull)
     gid = jnp.where(is_box, world.box_geom_id[slot], _mjcf.GROUND_GEOM)
     gid = jnp.where(jnp.isfinite(t), gid, -1).astype(jnp.int32)
     return t.reshape(S, S), gid.reshape(S, S)
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(impl, cfg: EnvConfig, cull: bool):
+    """`impl` for one camera, with a vmap rule: under `jax.vmap` (brax's VmapWrapper, a batch of
+    poses) it renders the frames one after another with `lax.map` on CPU, where a frame's
+    (pixels x boxes) work stays in cache (measured 3 ms/frame against 14 ms/frame for a plain
+    vmap of 16 on this 2-core CPU); on GPU/TPU it is a plain vmap."""
+
+    def one(world, cam_pos, cam_yaw):
+        return impl(world, cam_pos, cam_yaw, cfg, cull)
+
+    f = jax.custom_batching.custom_vmap(one)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, world, cam_pos, cam_yaw):
+        args = (world, cam_pos, cam_yaw)
+        leaves, tree = jax.tree.flatten(args)
+        flags = jax.tree.leaves(in_batched)
+        if jax.default_backend() != "cpu":
+            axes = jax.tree.unflatten(tree, [0 if b else None for b in flags])
+            out = jax.vmap(one, in_axes=tuple(axes))(*args)
+        else:
+            batched = [x for x, b in zip(leaves, flags) if b]
+
+            def step(xs):
+                it = iter(xs)
+                full = [next(it) if b else x for x, b in zip(leaves, flags)]
+                return f(*jax.tree.unflatten(tree, full))  # f again: nested vmaps still work
+
+            out = jax.lax.map(step, batched)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
 
 
 def _frac(x):
@@ -221,8 +304,14 @@ def _facade(rgb, pattern, u, width, z, top):
 def render_rgb(world: World, cam_pos, cam_yaw, cfg: EnvConfig, cull: bool = True):
     """uint8 (S, S, 3) RGB view from cam_pos (3,) with heading cam_yaw (see module docstring)."""
     cam_pos, cam_yaw = _check(world, cam_pos, cam_yaw, cfg)
+    return _batched(_rgb_impl, cfg, bool(cull))(world, cam_pos, cam_yaw)
+
+
+def _rgb_impl(world, cam_pos, cam_yaw, cfg, cull):
     S = cfg.image_size
     t, slot, is_box, (dx, dy, dz) = _trace(world, cam_pos, cam_yaw, cfg, cull)
+    # keep XLA from fusing (and so recomputing) the ray-box reduction into every shading op
+    t, slot, is_box = jax.lax.optimization_barrier((t, slot, is_box))
     tf = jnp.where(jnp.isfinite(t), t, 0.0)
     px = cam_pos[0] + tf * dx
     py = cam_pos[1] + tf * dy

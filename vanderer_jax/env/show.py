@@ -3,6 +3,7 @@
     vanderer show town01 --out town01.png
     vanderer show town03 --out t3.png --pose 300,250,1.57 --size 128
     vanderer show town02 --out t2.png --start-pose 0      # the first start pose of seed 0
+    vanderer show all --out docs/img                      # the README images of every town
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("town", help="town01 .. town05")
-    parser.add_argument("--out", required=True, help="PNG file to write")
+    parser.add_argument("town", help="town01 .. town05, or 'all' for the README images")
+    parser.add_argument("--out", required=True, help="PNG file to write (a folder for 'all')")
     parser.add_argument("--pose", default=None, help="x,y,yaw (metres, metres, radians): also render the ego view")
     parser.add_argument("--start-pose", type=int, default=None, metavar="SEED",
                         help="use the town's start pose of this seed as --pose")
@@ -48,13 +49,7 @@ def compose(town_name: str, pose=None, size: int = 128, map_size: int = 800) -> 
     if not (8 <= size <= 1024 and size % 8 == 0):
         raise ValueError(f"--size must be a multiple of 8 in [8, 1024], got {size}")
     m = maps.draw_map(town, size_px=map_size)
-    # heading arrow at the pose
-    c = maps.world_to_px(town, pose[:2], map_size)
-    tip = maps.world_to_px(town, pose[:2] + 15.0 * np.array([np.cos(pose[2]), np.sin(pose[2])]), map_size)
-    cv2.arrowedLine(m, tuple(int(v) for v in c), tuple(int(v) for v in tip), (255, 255, 255), 3, cv2.LINE_AA,
-                    tipLength=0.35)
-    cv2.arrowedLine(m, tuple(int(v) for v in c), tuple(int(v) for v in tip), (220, 20, 20), 2, cv2.LINE_AA,
-                    tipLength=0.35)
+    _arrow(m, town, pose, map_size)  # heading arrow at the pose
     ego = ego_view(town_name, pose, size)
     ego = cv2.resize(ego, (map_size, map_size), interpolation=cv2.INTER_NEAREST)
     return np.concatenate([m, np.full((map_size, 8, 3), 255, np.uint8), ego], 1)
@@ -70,9 +65,87 @@ def ego_view(town_name: str, pose, size: int = 128) -> np.ndarray:
     return np.asarray(render.render_pose(world, np.asarray(pose, np.float32), cfg))
 
 
+def showcase_pose(town_name: str, candidates: int = 48) -> np.ndarray:
+    """A deterministic ego pose that shows the town well: on a lane 20-35 m before a junction,
+    choosing (of `candidates`) the view with most building pixels and colours."""
+    import jax
+
+    from vanderer_jax.config import EnvConfig
+    from vanderer_jax.env import mjcf, render, towns
+
+    town = towns.get_town(town_name)
+    cfg = EnvConfig(image_size=64)
+    rng = np.random.default_rng(12345)
+    poses = []
+    for li in rng.choice(len(town.lane_polylines), min(candidates, len(town.lane_polylines)), replace=False):
+        pl = town.lane_polylines[li]
+        i = max(0, len(pl) - int(rng.integers(20, 36)))
+        t = pl[min(i + 1, len(pl) - 1)] - pl[i]
+        poses.append([pl[i, 0], pl[i, 1], np.arctan2(t[1], t[0])])
+    poses = np.asarray(poses, np.float32)
+    world = render.world_from_town(town)
+
+    def one(p):
+        cam, yaw = render.camera_from_pose(p, cfg)
+        _, ids = render.render_depth_ids(world, cam, yaw, cfg)
+        return ids, render.render_rgb(world, cam, yaw, cfg)
+
+    ids, rgb = map(np.asarray, jax.jit(jax.vmap(one))(jnp_asarray(poses)))
+    b = ids - mjcf.BOX_GEOM_OFFSET
+    building = (b >= 0) & np.isin(b, np.nonzero(town.box_kind != towns.KIND_SIDEWALK)[0])
+    colours = np.array([len(np.unique(im.reshape(-1, 3) // 24, axis=0)) for im in rgb])
+    score = building.mean((1, 2)).clip(0, 0.45) + 0.004 * colours
+    return poses[int(np.argmax(score))]
+
+
+def jnp_asarray(x):
+    import jax.numpy as jnp
+
+    return jnp.asarray(x)
+
+
+def make_docs_images(out_dir: str, size: int = 128, map_size: int = 640) -> list[str]:
+    """docs images: <town>_map.png (map, ego pose arrowed) and <town>_ego.png (2x nearest) each."""
+    import os
+
+    import cv2
+
+    from vanderer_jax.env import maps, towns
+
+    written = []
+    for name in towns.TOWN_NAMES:
+        pose = showcase_pose(name)
+        m = maps.draw_map(towns.get_town(name), size_px=map_size)
+        _arrow(m, towns.get_town(name), pose, map_size)
+        m = (m // 6) * 6 + 3  # posterise slightly: the PNG shrinks ~2x, invisible to the eye
+        written.append(maps.save_png(m, os.path.join(out_dir, f"{name}_map.png")))
+        ego = ego_view(name, pose, size)
+        ego = cv2.resize(ego, (2 * size, 2 * size), interpolation=cv2.INTER_NEAREST)
+        written.append(maps.save_png(ego, os.path.join(out_dir, f"{name}_ego.png")))
+        print(f"{name}: ego pose {np.round(pose, 2).tolist()}")
+    return written
+
+
+def _arrow(m, town, pose, map_size):
+    import cv2
+
+    from vanderer_jax.env import maps
+
+    c = maps.world_to_px(town, pose[:2], map_size)
+    tip = maps.world_to_px(town, pose[:2] + 0.04 * town.extent * np.array([np.cos(pose[2]), np.sin(pose[2])]),
+                           map_size)
+    for col, w in (((255, 255, 255), 5), ((220, 20, 20), 3)):
+        cv2.arrowedLine(m, tuple(int(v) for v in c), tuple(int(v) for v in tip), col, w, cv2.LINE_AA,
+                        tipLength=0.4)
+
+
 def run(args: argparse.Namespace) -> int:
     from vanderer_jax.env import maps, towns
 
+    if args.town == "all":
+        for p in make_docs_images(args.out, args.size, min(args.map_size, 640)):
+            print(f"wrote {p}")
+        return 0
     if args.town not in towns.TOWN_NAMES:
         raise ValueError(f"unknown town {args.town!r}; valid towns: {', '.join(towns.TOWN_NAMES)}")
     pose = parse_pose(args.pose) if args.pose is not None else None

@@ -584,7 +584,7 @@ def build_town(spec: TownSpec) -> Town:
     # sidewalk slabs (raised curbs): chunks of each road side between junctions
     occ = _Occupancy(spec.extent)
     for k in range(E):
-        occ.line(center[k], halfw[k] + sw + 0.5)
+        occ.line(center[k], halfw[k] + sw - 0.5)  # buildings test a footprint grown by 0.6 m
     for v in range(J):
         occ.disc(nodes[v], rad[v] + 1.0)
     sw_rgb = tuple(c / 255 for c in C_SIDEWALK)
