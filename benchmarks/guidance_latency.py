@@ -151,7 +151,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     base = get_preset(args.preset).replace(guidance={"strategy": args.strategy, "variance_threshold": 0.0})
-    params = pretrained.random_params(base, jax.random.key(0))
+    params = pretrained.random_params(base, jax.random.key(0), args.strategy)
     dev = device_name()
     peak = peak_for(dev)
     print(f"device: {dev}   jax {jax.__version__}   preset {args.preset}   strategy {args.strategy}")

@@ -52,7 +52,7 @@ if __name__ == "__main__":
         cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", **({"cost": args.cost} if args.cost else {})},
                                               env={"town": town})
         if args.random_init:
-            params = pretrained.random_params(cfg, jax.random.key(0))
+            params = pretrained.random_params(cfg, jax.random.key(0), cfg.guidance.strategy)
         else:
             params, cfg, _ = pretrained.load_params(cfg, "vanderer", town=town, weights_dir=args.weights)
         env = make_env(town, cfg.env)

@@ -17,7 +17,7 @@ from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
 def step_latency(cfg, repeats=5):
     from vanderer_jax import guidance, pretrained
 
-    params = pretrained.random_params(cfg, jax.random.key(0))
+    params = pretrained.random_params(cfg, jax.random.key(0), cfg.guidance.strategy)
     fn = guidance.make_guided_step(cfg)
     s = cfg.vae.image_size
     frames = jnp.zeros((cfg.policy.context_frames, s, s, 3), jnp.uint8)

@@ -101,4 +101,4 @@ def test_cli_explore_missing_weights_names_the_file(tmp_path, capsys):
             str(tmp_path / "y"), "--calls", "1"]
     assert cli_main(args) == 2
     err = capsys.readouterr().err
-    assert "nothing" in err and "not found" in err
+    assert "nothing" in err and "vae.msgpack" in err

@@ -91,7 +91,7 @@ def run(args) -> int:
         g["cost"] = args.cost
     cfg = cfg.replace(guidance=g, env={"town": args.town})
     if args.random_init:
-        params = pretrained.random_params(cfg, jax.random.key(args.seed))
+        params = pretrained.random_params(cfg, jax.random.key(args.seed), method)
         weights_note = "random-init"
     else:
         params, cfg, manifests = pretrained.load_params(cfg, method, town=args.town, weights_dir=args.weights)

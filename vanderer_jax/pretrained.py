@@ -32,16 +32,24 @@ NEEDS = {
 }
 
 
-def random_params(cfg: Preset, key) -> GuidanceParams:
-    """Randomly initialised nets of the preset's sizes (tests, benchmarks: NOT a trained agent)."""
+def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidanceParams:
+    """Randomly initialised nets of the preset's sizes (tests, benchmarks: NOT a trained agent).
+
+    With `strategy`, only the nets that strategy needs are built (the others are None).
+    """
     k = jax.random.split(key, 6)
     latent_shape = cfg.vae.latent_shape
-    target, predictor = rnd_net.init_rnd(k[4], latent_shape)
+    need = NEEDS[strategy] + (("rnd",) if strategy == "rnd" else ()) if strategy else (
+        "policy", "world_model", "nomad", "rnd")
+    target = predictor = None
+    if "rnd" in need:
+        target, predictor = rnd_net.init_rnd(k[4], latent_shape)
     return GuidanceParams(
         vae=vae_net.init_vae(k[0], cfg.vae),
-        policy=policy.init_policy(k[1], cfg.policy, latent_shape),
-        world_model=world_model.init_world_model(k[2], cfg.world_model, latent_shape),
-        nomad=policy.init_nomad(k[3], cfg.nomad),
+        policy=policy.init_policy(k[1], cfg.policy, latent_shape) if "policy" in need else None,
+        world_model=(world_model.init_world_model(k[2], cfg.world_model, latent_shape)
+                     if "world_model" in need else None),
+        nomad=policy.init_nomad(k[3], cfg.nomad) if "nomad" in need else None,
         rnd_target=target,
         rnd_predictor_init=predictor,
     )
@@ -56,7 +64,7 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
     """
     from vanderer_jax import weights as W
 
-    templates = random_params(cfg, jax.random.key(0))
+    templates = random_params(cfg, jax.random.key(0), strategy)
     manifests = {}
 
     def get(name, template, expected, per_town):

@@ -107,7 +107,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             g["cost"] = cost
         cfg = base_cfg.replace(guidance=g, env={"town": town})
         if random_init:
-            params, hashes = pretrained.random_params(cfg, jax.random.key(0)), "random-init"
+            params, hashes = pretrained.random_params(cfg, jax.random.key(0), method), "random-init"
         else:
             params, cfg, manifests = pretrained.load_params(cfg, method, town=town, weights_dir=weights_dir)
             hashes = {k: v.get("sha256", "?")[:16] for k, v in manifests.items()}
