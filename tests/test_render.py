@@ -144,6 +144,15 @@ def test_vmap_over_stacked_worlds(world):
     assert h(cams[None], yaws[None]).shape == (1, 2, 32, 32, 3)
 
 
+def test_vmap_rule_plain_branch(world, town, monkeypatch):
+    """The accelerator branch of the vmap rule (a plain vmap) gives the same frames."""
+    poses = jnp.asarray(town.start_poses(6, 2))
+    f = lambda: np.asarray(jax.jit(jax.vmap(lambda q: render.render_pose(world, q, CFG)))(poses))
+    seq = f()
+    monkeypatch.setattr(render, "_sequential_batches", lambda: False)
+    np.testing.assert_array_equal(f(), seq)
+
+
 def test_image_content(world, town):
     """The ego view shows sky (blue-ish top), road (grey bottom) and more than a few colours."""
     cfg = EnvConfig(image_size=64)

@@ -267,3 +267,18 @@ def test_env_config_camera():
     m = mujoco.MjModel.from_xml_string(xml)
     assert m.cam_fovy[0] == pytest.approx(70.0)
     assert m.cam_pos[0][2] + mjcf.CAR_Z == pytest.approx(2.0)
+
+
+def test_show_cli(tmp_path):
+    from vanderer_jax import cli
+
+    out = tmp_path / "t2.png"
+    assert cli.main(["show", "town02", "--out", str(out), "--map-size", "200"]) == 0
+    img = __import__("cv2").imread(str(out))
+    assert img.shape == (200, 200, 3)
+    out2 = tmp_path / "t2e.png"
+    assert cli.main(["show", "town02", "--out", str(out2), "--map-size", "200", "--start-pose", "0",
+                     "--size", "32"]) == 0
+    assert __import__("cv2").imread(str(out2)).shape == (200, 408, 3)
+    assert cli.main(["show", "town9", "--out", str(out)]) == 2
+    assert cli.main(["show", "town02", "--out", str(out), "--pose", "1,2"]) == 2

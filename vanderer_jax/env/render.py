@@ -7,9 +7,12 @@ row 0 is the top, column 0 the left; square images of ``cfg.image_size`` pixels 
 
 Per frame: the ``cfg.render_k`` boxes nearest to the camera (exact point-to-box distance) among
 those that can lie in the horizontal view wedge are chosen with ``lax.top_k``; every pixel's ray is
-slab-tested against them and against the ground plane z = 0. Hits farther than ``cfg.far_clip``
-are dropped (sky), so culling is exact whenever at most ``render_k`` boxes of the wedge lie within
-the far clip. Shading: ground colour from the town's raster, facade patterns computed from the hit
+slab-tested against them and against the ground plane z = 0 (x/y slabs once per image column and
+box, since a level camera's column shares one horizontal direction; the z slab per pixel; the
+nearest box by one fused integer min). Hits farther than ``cfg.far_clip`` are dropped (sky), so
+culling is exact whenever at most ``render_k`` boxes of the wedge lie within the far clip.
+Measured on the 2-core CPU: ~3 ms per 128x128 frame, single or batched (under ``jax.vmap`` the
+frames run one after another, see `_batched`); ``cull=False`` (all 600 slots) ~0.2 s. Shading: ground colour from the town's raster, facade patterns computed from the hit
 point's box coordinates, Lambert sun, sky gradient, distance fog reaching the sky colour at
 ``cfg.fog_distance``.
 
@@ -237,6 +240,11 @@ def _depth_ids_impl(world, cam_pos, cam_yaw, cfg, cull):
     return t.reshape(S, S), gid.reshape(S, S)
 
 
+def _sequential_batches() -> bool:
+    """Render a vmapped batch frame by frame (CPU) rather than as one wide array (GPU/TPU)."""
+    return jax.default_backend() == "cpu"
+
+
 @functools.lru_cache(maxsize=None)
 def _batched(impl, cfg: EnvConfig, cull: bool):
     """`impl` for one camera, with a vmap rule: under `jax.vmap` (brax's VmapWrapper, a batch of
@@ -254,7 +262,7 @@ def _batched(impl, cfg: EnvConfig, cull: bool):
         args = (world, cam_pos, cam_yaw)
         leaves, tree = jax.tree.flatten(args)
         flags = jax.tree.leaves(in_batched)
-        if jax.default_backend() != "cpu":
+        if not _sequential_batches():
             axes = jax.tree.unflatten(tree, [0 if b else None for b in flags])
             out = jax.vmap(one, in_axes=tuple(axes))(*args)
         else:
