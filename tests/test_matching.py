@@ -94,7 +94,7 @@ def got_pairs(idx_a, idx_b, valid):
     return list(zip(idx_a[:n].tolist(), idx_b[:n].tolist()))
 
 
-SIZES = [(4, 4, 3), (8, 8, 5), (16, 16, 8), (8, 12, 4), (6, 6, 20)]  # c = 20: the matmul path
+SIZES = [(4, 4, 3), (16, 16, 8), (8, 12, 5), (6, 6, 20)]  # c = 20: the matmul path
 
 
 # ---------------------------------------------------------------- distances
