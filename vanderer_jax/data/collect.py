@@ -83,7 +83,8 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
             compress: bool = True, deadline: float | None = None, progress: bool = True,
             env=None, max_rounds: int = 100_000, log=print) -> dict:
     """Collect until every town in `towns` has >= frames / len(towns) kept frames, or until
-    `deadline` (a `time.time()` value) passes (the round in flight is finished first).
+    `deadline` (a `time.time()` value) passes (the round in flight stops after its current chunk
+    of calls; its drives are kept, shorter).
 
     Round r drives `batch` cars at once, spread round-robin over the towns that still need frames,
     and writes one shard per town (`<town>_<r:05d>.npz`, possibly empty). Every round is a pure
@@ -155,8 +156,13 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
             eidx[sel] = env_towns.index(t)
         rng = np.random.default_rng([int(seed), int(r), 4242])
         bar.set_postfix_str(f"round {r}: {', '.join(active)}")
+        t_round = time.time()
         rgb, pose, alive, _ = expert.drive_batch(env, town_objs, eidx, poses, calls, ecfg, rng,
-                                                 env_cfg=env_cfg, chunk_calls=chunk_calls, graphs=graphs)
+                                                 env_cfg=env_cfg, chunk_calls=chunk_calls, graphs=graphs,
+                                                 deadline=deadline,
+                                                 on_chunk=None if progress else (lambda d: log(
+                                                     f"collect:   round {r}: {d}/{calls} calls, "
+                                                     f"{time.time() - t_round:.1f}s")))
         for t, tid in zip(active, tids):
             sel = np.array([i for i, s_ in enumerate(slots) if s_ == t])
             kept = expert.cut_drives(rgb[:, sel], pose[:, sel], alive[:, sel], ecfg)
@@ -172,6 +178,9 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
             st["kept_frames"] += rec["frames"]
             st["cut_drives"] += int(np.sum(kept["kept"] < calls))
         ds.write_manifest(out, manifest)
+        if not progress:
+            log(f"collect: round {r} ({len(active)} towns, {batch} cars x {rgb.shape[0]} calls) in "
+                f"{time.time() - t_round:.1f}s; kept {sum(have(t) for t in towns)} frames so far")
         rounds_run += 1
         r += 1
     bar.close()

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import Any, NamedTuple
 
 import jax
@@ -95,7 +96,8 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
     x, y, yaw = (float(v) for v in pose)
     u, v = planner.nearest_directed_edge(graph, (x, y), yaw)
     lane = _lane_of(town, u, v, (x, y))
-    path = planner.chain_routes(graph, rng, (u, v), length_m + graph_arc_length(graph, u, v),
+    # lanes stop short of junctions and turning arcs cut corners: ask the graph for 15 % more
+    path = planner.chain_routes(graph, rng, (u, v), 1.15 * length_m + graph_arc_length(graph, u, v),
                                 cfg.min_route, cfg.max_route)
     route_fn = getattr(towns_mod, "route_polyline", None)
     if route_fn is not None and hasattr(town, "lane_polylines"):
@@ -270,13 +272,14 @@ def start_poses(town, seed: int, n: int) -> np.ndarray:
 
 def drive_batch(env, town_objs: list, town_index: np.ndarray, poses0: np.ndarray, num_calls: int,
                 cfg: ExpertConfig, rng: np.random.Generator, env_cfg=None, chunk_calls: int | None = None,
-                graphs: list | None = None, on_chunk=None):
+                graphs: list | None = None, on_chunk=None, deadline: float | None = None):
     """Drive a batch of cars: car b starts at `poses0[b]` in town `town_objs[town_index[b]]`
     (`town_index` indexes the env's towns). Plans every car's route, then drives `num_calls` calls
     in chunks of `chunk_calls` (one compiled scan, reused for every chunk and batch of this
     shape). Returns numpy records (T, B, ...): rgb, pose, alive, and the Routes.
 
-    `on_chunk(calls_done)` is called after every chunk (progress bars)."""
+    `on_chunk(calls_done)` is called after every chunk (progress bars). Past `deadline` (a
+    `time.time()` value) no new chunk starts: the drives end after the calls done so far."""
     env_cfg = env_cfg if env_cfg is not None else getattr(env, "cfg", None)
     if env_cfg is None:
         raise ValueError("drive_batch: pass env_cfg (the env has no .cfg)")
@@ -296,6 +299,8 @@ def drive_batch(env, town_objs: list, town_index: np.ndarray, poses0: np.ndarray
     recs = []
     done = 0
     while done < num_calls:
+        if deadline is not None and done > 0 and time.time() > deadline:
+            break
         fs, rec = follow_jit(env, routes, fs, chunk, cfg)
         recs.append(jax.device_get((rec.rgb, rec.pose, rec.alive)))
         done += chunk

@@ -1,0 +1,218 @@
+"""Trainers: the generic loop (schedule, resume), each net's few steps, packing, the device script."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vanderer_jax.config import get_preset
+from vanderer_jax.data import dataset as ds
+from vanderer_jax.env.towns import TOWN_NAMES
+from vanderer_jax.train import trainers as tr
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = get_preset("tiny")
+TC = tr.TrainConfig(batch_size=8, steps_per_call=5, eval_batches=2, lr=1e-3, ckpt_every_s=1e9)
+
+
+# ----------------------------------------------------------------------------- the loop, with a stand-in loss
+
+
+def _regression_task():
+    """Linear regression y = x @ w* as a stand-in net: cheap to compile, loss must fall."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(512, 4)).astype(np.float32)
+    w = rng.normal(size=(4, 2)).astype(np.float32)
+    data = {"x": jnp.asarray(x), "y": jnp.asarray(x @ w)}
+    params = {"w": jnp.zeros((4, 2)), "b": jnp.zeros((2,))}
+
+    def loss_fn(p, batch, key):
+        xb, yb = batch
+        l = jnp.mean((xb @ p["w"] + p["b"] - yb) ** 2)
+        return l, {"loss": l}
+
+    def sample_fn(d, key):
+        i = jax.random.randint(key, (16,), 0, d["x"].shape[0])
+        return d["x"][i], d["y"][i]
+
+    return params, loss_fn, sample_fn, data
+
+
+def test_fit_reduces_a_stand_in_loss_and_logs(tmp_path):
+    params, lf, sf, data = _regression_task()
+    log = str(tmp_path / "log.jsonl")
+    tc = dataclasses.replace(TC, lr=0.05, ema_decay=0.9)
+    r = tr.fit("reg", params, lf, sf, data, tc, steps=200, val_data=data, log_path=log, progress=False)
+    assert r.step == 200 and r.steps_this_run == 200 and r.stopped_by == "steps"
+    assert r.history[-1]["loss"] < 0.05 * r.history[0]["loss"]
+    assert r.val_loss < 0.05 and np.isfinite(r.final_loss)
+    rows = [json.loads(l) for l in open(log)]
+    assert len(rows) == 40 and rows[-1]["step"] == 200 and rows[0]["net"] == "reg"
+    # warm-up then cosine decay
+    lrs = [row["lr"] for row in rows]
+    assert lrs[0] < lrs[1] and lrs[-1] < 0.2 * max(lrs)
+    png = tr.plot_curves(log, str(tmp_path / "c.png"))
+    assert png and os.path.getsize(png) > 1000
+
+
+def test_fit_with_a_time_budget_stops_in_time():
+    import time
+
+    params, lf, sf, data = _regression_task()
+    t = time.time()
+    r = tr.fit("reg", params, lf, sf, data, TC, budget_s=1.5, progress=False)
+    assert r.stopped_by == "budget" and r.step >= 5
+    assert time.time() - t < 1.5 + r.compile_s + 2.0
+
+
+def test_checkpoint_resume_continues_the_step_count(tmp_path):
+    params, lf, sf, data = _regression_task()
+    ck = str(tmp_path / "reg.ckpt.msgpack")
+    a = tr.fit("reg", params, lf, sf, data, TC, steps=40, stop_at=20, ckpt_path=ck, progress=False)
+    assert a.step == 20 and a.stopped_by == "stop_at" and os.path.exists(ck)
+    b = tr.fit("reg", params, lf, sf, data, TC, steps=40, ckpt_path=ck, progress=False)
+    assert b.step == 40 and b.steps_this_run == 20
+    # same result as one uninterrupted run of 40 steps (same keys, same schedule)
+    c = tr.fit("reg", params, lf, sf, data, TC, steps=40, progress=False)
+    for k in ("w", "b"):
+        np.testing.assert_allclose(np.asarray(b.raw_params[k]), np.asarray(c.raw_params[k]), rtol=1e-5, atol=1e-6)
+    d = tr.fit("reg", params, lf, sf, data, TC, steps=40, ckpt_path=ck, resume=False, progress=False)
+    assert d.steps_this_run == 40
+
+
+def test_lr_schedule():
+    tc = tr.TrainConfig(lr=1.0, final_lr_frac=0.1)
+    assert tr.lr_at(0.0, tc, 0.1) == 0.0
+    assert tr.lr_at(0.1, tc, 0.1) == pytest.approx(1.0)
+    assert tr.lr_at(1.0, tc, 0.1) == pytest.approx(0.1)
+    assert 0.1 < tr.lr_at(0.55, tc, 0.1) < 1.0
+
+
+def test_fit_rejects_bad_lengths():
+    params, lf, sf, data = _regression_task()
+    with pytest.raises(ValueError, match="steps or budget_s"):
+        tr.fit("reg", params, lf, sf, data, TC, progress=False)
+    with pytest.raises(ValueError, match="steps must be > 0"):
+        tr.fit("reg", params, lf, sf, data, TC, steps=0, progress=False)
+
+
+# ----------------------------------------------------------------------------- packing
+
+
+def test_int8_deltas_and_stored_dtype_round_trip():
+    rng = np.random.default_rng(0)
+    base = {"a": {"w": rng.normal(size=(16, 8)).astype(np.float32)}, "n": np.arange(3)}
+    ft = {"a": {"w": base["a"]["w"] + 1e-3 * rng.normal(size=(16, 8)).astype(np.float32)}, "n": np.arange(3)}
+    fbase = {"a": base["a"]}
+    fft = {"a": ft["a"]}
+    q = tr.quantize_delta(fft, fbase)
+    assert q["q"]["a"]["w"].dtype == np.int8
+    rec = tr.dequantize_delta(tr.from_msgpack(tr.to_msgpack(q)), fbase)
+    err = np.abs(rec["a"]["w"] - fft["a"]["w"]).max()
+    assert err <= np.abs(fft["a"]["w"] - fbase["a"]["w"]).max() / 127 * 0.51 + 1e-7
+    st = tr.params_as_stored(base, "float16")
+    assert st["a"]["w"].dtype == np.float16 and st["n"].dtype == base["n"].dtype
+
+
+# ----------------------------------------------------------------------------- the nets, a few steps each
+
+
+@pytest.fixture(scope="module")
+def synth():
+    fr, po, dr, st = ds.synthetic_drives(4, 20, 32, seed=1)
+    return fr, po, ds.window_index(dr, st, 4, 8)
+
+
+def _finite_and_not_worse(r):
+    losses = [h["loss"] for h in r.history]
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-2:]) <= 1.5 * losses[0]
+
+
+def test_vae_trainer_few_steps(synth):
+    fr, _, _ = synth
+    p, lf, sf, data = tr.vae_task(TINY.vae, fr, jax.random.PRNGKey(0), TC)
+    r = tr.fit("vae", p, lf, sf, data, TC, steps=10, progress=False)
+    _finite_and_not_worse(r)
+    assert r.history[-1]["loss"] < r.history[0]["loss"]
+
+
+def test_policy_trainer_few_steps(synth):
+    fr, po, idx = synth
+    lat = np.random.default_rng(0).normal(size=(fr.shape[0],) + TINY.vae.latent_shape).astype(np.float32)
+    p, lf, sf = tr.policy_task(TINY.policy, TINY.vae.latent_shape, jax.random.PRNGKey(0), TC)
+    r = tr.fit("policy", p, lf, sf, tr.window_data(lat, po, idx), TC, steps=10, progress=False)
+    _finite_and_not_worse(r)
+
+
+def test_world_model_trainer_few_steps(synth):
+    fr, po, idx = synth
+    lat = np.random.default_rng(0).normal(size=(fr.shape[0],) + TINY.vae.latent_shape).astype(np.float32)
+    p, lf, sf = tr.world_model_task(TINY.world_model, TINY.vae.latent_shape, jax.random.PRNGKey(0), TC)
+    r = tr.fit("wm", p, lf, sf, tr.window_data(lat, po, idx), TC, steps=10, progress=False)
+    _finite_and_not_worse(r)
+
+
+@pytest.mark.slow
+def test_nomad_trainer_few_steps(synth):
+    fr, po, idx = synth
+    p, lf, sf = tr.nomad_task(TINY.nomad, jax.random.PRNGKey(0), TC)
+    r = tr.fit("nomad", p, lf, sf, tr.window_data(fr, po, idx), TC, steps=5, progress=False)
+    _finite_and_not_worse(r)
+
+
+# ----------------------------------------------------------------------------- the device script, tiny, on CPU
+
+
+def _device_run(tmp_path, stages, extra=()):
+    data = str(tmp_path / "data")
+    ds.write_synthetic(data, ["town01", "town02"], 4, 24, 32, all_towns=list(TOWN_NAMES))
+    out = str(tmp_path / "out")
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "device_train.py"), "--preset", "tiny",
+           "--budget-s", "60", "--guard-grace-s", "400", "--data", data, "--out", out,
+           "--towns", "town01,town02", "--stages", stages, *extra]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    return out, p.stdout
+
+
+@pytest.mark.slow
+def test_device_script_tiny_outputs_load(tmp_path):
+    out, stdout = _device_run(tmp_path, "vae,policy,world_model")
+    files = sorted(os.listdir(out))
+    assert {"vae.msgpack", "policy.msgpack", "policy_towns.msgpack", "world_model.msgpack", "manifest.json",
+            "train_log.jsonl"} <= set(files)
+    assert len(files) <= 8 and all(os.path.getsize(os.path.join(out, f)) < 16 * 2 ** 20 for f in files)
+    man = json.load(open(os.path.join(out, "manifest.json")))
+    assert man["done"] and man["nets"]["vae"]["scale_factor"] > 0
+    for k in ("vae", "policy", "world_model", "policy_town01", "policy_town02"):
+        n = man["nets"][k]
+        assert n["data_hash"] and n["town_hash"] and n["device"] and n["steps"] > 0
+        assert np.isfinite(n["final_loss"])
+    for stage in ("vae", "encode", "policy", "policy_ft", "world_model"):
+        assert stage in man["stages"]
+    assert "vae:" in stdout and "policy_ft" in stdout
+    # unpack into a weights folder; every file loads into its preset's template with its config
+    wdir = str(tmp_path / "weights")
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    try:
+        import device_train
+    finally:
+        sys.path.pop(0)
+    names = device_train.unpack(out, wdir)
+    assert set(names) == {"vae", "policy", "policy_town01", "policy_town02", "world_model"}
+    from vanderer_jax import pretrained
+
+    params, cfg, mans = pretrained.load_params(TINY, "vanderer", town="town01", weights_dir=wdir)
+    assert cfg.vae.scale_factor == pytest.approx(man["nets"]["vae"]["scale_factor"])
+    assert mans["policy"]["town"] == "town01"
+    assert os.path.exists(os.path.join(wdir, "train_curves.png"))
