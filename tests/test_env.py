@@ -153,6 +153,21 @@ def test_collision_with_building(env, fns):
     assert dist > d_face - 0.1
 
 
+def test_non_finite_waypoints_stop_the_car(env, fns):
+    s = fns["step"](fns["reset"](jax.random.PRNGKey(5), 0), STRAIGHT)
+    assert not bool(s.info["bad_action"])
+    bad = STRAIGHT.at[3, 1].set(jnp.nan)
+    p0 = np.asarray(s.info["pose"])
+    s = fns["step"](s, STRAIGHT.at[0, 0].set(jnp.nan))
+    assert bool(s.info["bad_action"])
+    s = fns["step"](s, bad)  # only the executed waypoints matter: index 3 is not tracked
+    assert not bool(s.info["bad_action"])
+    s = fns["step"](fns["step"](s, jnp.full_like(STRAIGHT, jnp.inf)), jnp.full_like(STRAIGHT, jnp.nan))
+    assert bool(s.info["bad_action"]) and np.all(np.isfinite(np.asarray(s.info["pose"])))
+    assert float(jnp.linalg.norm(s.pipeline_state.data.qvel[:2])) < 0.05  # braked to a stop
+    assert np.linalg.norm(np.asarray(s.info["pose"][:2]) - p0[:2]) < 20.0
+
+
 def test_same_key_same_trajectory(env, fns):
     def run(key):
         s = fns["reset"](key, 0)

@@ -19,7 +19,8 @@ Conventions
 * `State.info` (for drivers and evaluation, never for the policy): `pose` (3,) [x, y, yaw],
   `substep_xy` (substeps, 2) the car position after every simulation step of the last call,
   `coverage` (CoverageState), `in_collision` (bool, exact footprint test at the current pose),
-  `collision_onsets` (int32, during the last call), `town` (int32 index into `env.town_names`).
+  `collision_onsets` (int32, during the last call), `town` (int32 index into `env.town_names`),
+  `bad_action` (bool: the waypoints were not finite; the car then brakes where it is).
 * `State.pipeline_state` is an `EnvCore` holding everything `step` reads (MJX data, controller
   state, coverage, collision latch, town index). brax's AutoResetWrapper restores only
   `pipeline_state` and `obs`, so keeping all dynamic state there makes auto-reset exact;
@@ -165,6 +166,7 @@ class VandererEnv(Env):
         self.town_names = names
         self.horizon = int(horizon)
         self.pid_params = ctl.params_from_config(cfg)
+        self._obs_size = None
         town_objs = [towns.get_town(n) for n in names]
         self._build_physics(town_objs[0])
         self.tables = self._build_tables(town_objs)
@@ -247,8 +249,10 @@ class VandererEnv(Env):
 
     @property
     def observation_size(self):
-        shapes = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
-        return {k: v.shape for k, v in shapes.obs.items()}
+        if self._obs_size is None:  # brax's convention: shapes from an abstract reset
+            shapes = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
+            self._obs_size = {k: v.shape for k, v in shapes.obs.items()}
+        return dict(self._obs_size)
 
     @property
     def action_size(self) -> int:
@@ -309,6 +313,7 @@ class VandererEnv(Env):
         obs = {"rgb": self._render(tab, pose)}
         info = self._info(core, pose, jnp.broadcast_to(pose[:2], (self.cfg.substeps, 2)),
                           latch, jnp.zeros((), jnp.int32))
+        info["bad_action"] = jnp.zeros((), bool)
         zero = jnp.zeros((), jnp.float32)
         return State(pipeline_state=core, obs=obs, reward=zero, done=zero,
                      metrics=cov.metrics(c), info=info)
@@ -322,6 +327,9 @@ class VandererEnv(Env):
         dt = self.cfg.sim_dt
         pose0 = self._pose(core.data)
         targets = ctl.robot_to_world(pose0, wps[: min(self.cfg.exec_waypoints, wps.shape[0])])
+        # non-finite waypoints (a diverged policy) make the car brake and stop where it is
+        finite = jnp.all(jnp.isfinite(targets))
+        targets = jnp.where(finite, targets, pose0[None, :2])
         area0 = cov.area_m2(core.coverage)
 
         def substep(carry, _):
@@ -351,6 +359,7 @@ class VandererEnv(Env):
         hit_now = footprint_overlap(pose, self._car_half, tab.boxes, tab.box_valid)
         info = dict(state.info)  # keep what wrappers put there
         info.update(self._info(core, pose, xy, hit_now, n_onsets))
+        info["bad_action"] = ~finite
         return state.replace(pipeline_state=core, obs=obs, reward=cov.area_m2(c) - area0,
                              done=jnp.zeros_like(state.done), metrics=cov.metrics(c), info=info)
 
