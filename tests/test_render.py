@@ -44,7 +44,10 @@ def test_matches_mjx_ray(town, world):
 
     @jax.jit
     def mjx_rays(pnt, vecs):
-        return jax.vmap(lambda v: mjx.ray(mx, d, pnt, v, geomgroup=mjcf.RAY_GEOMGROUP, bodyexclude=car_body))(vecs)
+        # mjx.ray transforms rays with matmuls: full float32 on GPUs too (TF32 is off by ~5e-4)
+        with jax.default_matmul_precision("highest"):
+            return jax.vmap(lambda v: mjx.ray(mx, d, pnt, v, geomgroup=mjcf.RAY_GEOMGROUP,
+                                              bodyexclude=car_body))(vecs)
 
     ours = jax.jit(lambda p, y: render.render_depth_ids(world, p, y, CFG, cull=False))
     rays_cam = render.camera_rays(CFG)

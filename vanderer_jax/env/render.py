@@ -12,7 +12,8 @@ box, since a level camera's column shares one horizontal direction; the z slab p
 nearest box by one fused integer min). Hits farther than ``cfg.far_clip`` are dropped (sky), so
 culling is exact whenever at most ``render_k`` boxes of the wedge lie within the far clip.
 Measured on the 2-core CPU: ~3 ms per 128x128 frame, single or batched (under ``jax.vmap`` the
-frames run one after another, see `_batched`); ``cull=False`` (all 600 slots) ~0.2 s. Shading: ground colour from the town's raster, facade patterns computed from the hit
+frames run one after another, see `_batched`); ``cull=False`` (all 600 slots) ~0.2 s. On an H100
+(jax 0.11.2): 0.30 ms single, 0.0037 ms per frame in a vmapped batch of 256 (town03). Shading: ground colour from the town's raster, facade patterns computed from the hit
 point's box coordinates, Lambert sun, sky gradient, distance fog reaching the sky colour at
 ``cfg.fog_distance``.
 
