@@ -1,0 +1,82 @@
+"""experiments/eval_policy.py and experiments/eval_world_model.py end to end on the tiny preset
+with random nets (a synthetic held-out data folder stands in for collected expert drives, so no
+MJX drive has to compile); the study script's own smoke test is in test_curiosity_cost.py."""
+
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "experiments"))
+
+import eval_policy  # noqa: E402
+import eval_world_model  # noqa: E402
+from vanderer_jax.config import COSTS  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    from vanderer_jax.data import dataset as ds
+
+    d = str(tmp_path_factory.mktemp("heldout"))
+    ds.write_synthetic(d, ["town02"], drives_per_town=2, steps=22, image_size=32)  # 1 train + 1 val drive
+    return d
+
+
+def _finite(x):
+    return x is not None and np.isfinite(x)
+
+
+def test_eval_policy_end_to_end(tmp_path, data_dir):
+    res = eval_policy.main(["--preset", "tiny", "--random-init", "--towns", "town02", "--data", data_dir,
+                            "--max-windows", "4", "--max-frames", "8", "--recon-examples", "2",
+                            "--pf-calls-per-start", "0", "--out-dir", str(tmp_path), "--img-dir", str(tmp_path),
+                            "--quiet"])
+    for k in ("markdown", "json", "recon_png"):
+        assert os.path.getsize(res["paths"][k]) > 0 and res["paths"][k].startswith(str(tmp_path))
+    saved = json.load(open(res["paths"]["json"]))
+    assert _finite(saved["vae"]["all"]["mean"]) and saved["vae"]["all"]["n"] == 8
+    for kind in ("ours", "nomad"):
+        e = saved["policy"]["town02"][kind]["min_fde"]
+        assert e["n"] == 4 and _finite(e["mean"]) and e["mean"] >= 0
+        assert e["mean"] <= saved["policy"]["town02"][kind]["mean_fde"]["mean"] + 1e-6  # min <= mean over samples
+
+
+def test_collision_rates_pool_runs():
+    runs = [{"method": "random", "town": "town02", "metrics": {"collisions": c, "policy_calls": 100.0,
+                                                                "area_m2": 160.0, "apl_m": 2.0}} for c in (1, 2, 3)]
+    runs.append({"method": "nomad", "town": "town02", "metrics": {"collisions": 0.0, "policy_calls": 50.0,
+                                                                   "area_m2": 32.0, "apl_m": 1.0}})
+    r = eval_policy.collision_rates(runs)
+    assert r["random"]["town02"]["pf_percent"] == pytest.approx(2.0)  # 6 onsets / 300 calls
+    assert r["random"]["town02"]["runs"] == 3 and r["random"]["town02"]["area_m2_mean"] == 160.0
+    assert r["nomad"]["town02"]["pf_percent"] == 0.0
+
+
+def test_eval_world_model_end_to_end(tmp_path, data_dir):
+    res = eval_world_model.main(["--preset", "tiny", "--random-init", "--towns", "town02", "--data", data_dir,
+                                 "--max-windows", "4", "--rank-states", "2", "--grid-examples", "2",
+                                 "--out-dir", str(tmp_path), "--img-dir", str(tmp_path), "--quiet"])
+    for k in ("markdown", "json", "figure"):
+        assert os.path.getsize(res["paths"][k]) > 0 and res["paths"][k].startswith(str(tmp_path))
+    saved = json.load(open(res["paths"]["json"]))
+    pooled = saved["prediction"]["pooled"]
+    assert sorted(pooled, key=int) == ["1", "4", "8"]
+    for k in pooled.values():
+        for b in eval_world_model.BASELINES:
+            assert _finite(k[b]["mse"]["mean"]) and _finite(k[b]["paper"]["mean"])
+    assert saved["ranking"]["states"] == 2
+    for c in COSTS:
+        assert len(saved["ranking"]["raw"][c]["rho"]) == 2
+
+
+def test_drive_database_and_top_quarter():
+    lat = np.arange(10, dtype=np.float32)[:, None, None, None] * np.ones((1, 2, 2, 1), np.float32)
+    step = np.array([0, 1, 2, 3, 4, 0, 1, 2, 3, 4])  # two drives of 5 frames
+    db, valid = eval_world_model.drive_database(lat, step, 8, db_stride=2, capacity=4)
+    assert valid.tolist() == [True, True, False, False]  # frames 6 and 8 of the second drive only
+    assert db[:2, 0, 0, 0].tolist() == [6.0, 8.0]
+    assert eval_world_model.top_quarter_hit([0.1, 0.9, 0.2, 0.3], [0.0, 1.0, 0.5, 0.2]) == 1.0
+    assert eval_world_model.top_quarter_hit([0.9, 0.1, 0.2, 0.3], [0.0, 1.0, 0.5, 0.2]) == 0.0
