@@ -216,3 +216,30 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert cfg.vae.scale_factor == pytest.approx(man["nets"]["vae"]["scale_factor"])
     assert mans["policy"]["town"] == "town01"
     assert os.path.exists(os.path.join(wdir, "train_curves.png"))
+
+
+def test_exact_step_counts_with_partial_chunks(tmp_path):
+    params, lf, sf, data = _regression_task()
+    ck = str(tmp_path / "r.ckpt.msgpack")
+    a = tr.fit("reg", params, lf, sf, data, TC, steps=12, ckpt_path=ck, progress=False)
+    assert a.step == 12 and [h["step"] for h in a.history] == [5, 10, 12]
+    b = tr.fit("reg", params, lf, sf, data, TC, steps=13, ckpt_path=ck, progress=False)
+    assert b.step == 13 and b.steps_this_run == 1
+    c = tr.fit("reg", params, lf, sf, data, TC, steps=13, ckpt_path=ck, progress=False)
+    assert c.steps_this_run == 0
+
+
+def test_train_cli_errors(tmp_path):
+    from vanderer_jax import cli
+
+    assert cli.main(["train", "policy", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "w"),
+                     "--steps", "1"]) == 2
+    assert cli.main(["train", "policy", "--preset", "huge", "--data", str(tmp_path), "--out",
+                     str(tmp_path / "w"), "--steps", "1"]) == 2
+    d = str(tmp_path / "d")
+    ds.write_synthetic(d, ["town01"], 2, 16, 32, all_towns=list(TOWN_NAMES))
+    assert cli.main(["train", "policy", "--preset", "tiny", "--data", d, "--out", str(tmp_path / "w")]) == 2
+    assert cli.main(["train", "vae", "--preset", "tiny", "--data", d, "--out", str(tmp_path / "w"),
+                     "--steps", "1", "--town", "town01"]) == 2
+    assert cli.main(["train", "vae", "--preset", "cpu", "--data", d, "--out", str(tmp_path / "w"),
+                     "--steps", "1"]) == 2  # 32 px data, 128 px preset

@@ -247,12 +247,13 @@ def fit(name: str, params, loss_fn: Callable, sample_fn: Callable, data, tc: Tra
     start_step = int(st.step)
     if steps is not None and start_step >= steps:
         log(f"[{name}] checkpoint is already at step {start_step} >= {steps}")
-    n = int(tc.steps_per_call if steps is None else max(1, min(tc.steps_per_call, steps)))
+    n = int(tc.steps_per_call if steps is None else max(1, min(tc.steps_per_call, steps - start_step)))
     t0 = time.time()
     shapes = jax.tree_util.tree_map(lambda x: (tuple(jnp.shape(x)), str(jnp.result_type(x))), data)
     ck = None if cache is None or cache_key is None else ("chunk", cache_key, n, _compiled_fields(tc), str(shapes))
     compiled = cache.get(ck) if ck is not None else None
-    if compiled is None:
+    finished = steps is not None and start_step >= steps
+    if compiled is None and not finished:
         compiled = make_chunk(loss_fn, sample_fn, tc).lower(st, data, jnp.zeros((n,), jnp.float32)).compile()
         if ck is not None:
             cache[ck] = compiled
@@ -266,6 +267,7 @@ def fit(name: str, params, loss_fn: Callable, sample_fn: Callable, data, tc: Tra
     warm_steps = None if steps is None else min(tc.warmup_max_steps, tc.warmup_frac * steps)
     history = []
     losses_all = []
+    tails: dict = {}
     bar = tqdm(total=steps if steps is not None else None, initial=start_step, desc=name, unit="step",
                disable=not progress, leave=False)
     last_log = last_ckpt = time.time()
@@ -303,12 +305,19 @@ def fit(name: str, params, loss_fn: Callable, sample_fn: Callable, data, tc: Tra
                 if time.time() + per_chunk > end_time:
                     stopped = "budget"
                     break
-            lrs = np.array([lr_at(progress_frac(step + i), tc, warmup_frac()) for i in range(n)], np.float32)
-            st, losses, gnorms = compiled(st, data, jnp.asarray(lrs))
+            m = n if steps is None else min(n, steps - step)
+            if stop_at is not None:
+                m = min(m, max(1, stop_at - step))
+            if m != n and m not in tails:  # a shorter last chunk (exact step counts)
+                tails[m] = make_chunk(loss_fn, sample_fn, tc).lower(
+                    st, data, jnp.zeros((m,), jnp.float32)).compile()
+            run_chunk = compiled if m == n else tails[m]
+            lrs = np.array([lr_at(progress_frac(step + i), tc, warmup_frac()) for i in range(m)], np.float32)
+            st, losses, gnorms = run_chunk(st, data, jnp.asarray(lrs))
             losses = np.asarray(losses)
-            step += n
+            step += m
             losses_all.append(losses)
-            bar.update(n)
+            bar.update(m)
             now = time.time()
             rec = {"step": step, "loss": float(np.mean(losses)), "lr": float(lrs[-1]),
                    "grad_norm": float(np.mean(np.asarray(gnorms))), "time_s": round(elapsed_total(), 3)}
