@@ -169,7 +169,6 @@ def test_good_prefix_and_cut_drives():
     assert out["step"][:30].tolist() == list(range(30))
 
 
-@pytest.mark.slow
 def test_expert_drives_the_real_env_collision_free():
     from vanderer_jax.env.env import VandererEnv
 
