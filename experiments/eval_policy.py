@@ -45,6 +45,7 @@ from vanderer_jax.config import Preset  # noqa: E402
 HELDOUT_SEED = 7_000_003  # start poses of the held-out drives (training collections use round seeds)
 ROOT = os.path.dirname(HERE)
 IMG_DIR = os.path.join(ROOT, "docs", "img")
+STRATEGY = {"ours": "random", "nomad": "nomad"}  # the policy driving alone: one random sample per call
 
 
 # ============================================================================ held-out drives
@@ -96,9 +97,11 @@ def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, s
 
 
 def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: str = "val",
-                 drives_per_town: int = 4, calls: int = 80, seed: int = HELDOUT_SEED, progress: bool = True):
+                 drives_per_town: int = 4, calls: int = 80, seed: int = HELDOUT_SEED, progress: bool = True,
+                 max_drives: int | None = None):
     """(ExpertData of the held-out drives, description). With `data_dir`: its `split` of the towns
-    it has among `towns_list`; else freshly collected expert drives."""
+    it has among `towns_list` (the last `max_drives` drives of each town when given); else freshly
+    collected expert drives."""
     from vanderer_jax.data import dataset as ds
 
     if data_dir is None:
@@ -110,7 +113,13 @@ def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: st
         if not have:
             raise ValueError(f"{data_dir} has no shards of the towns {towns_list}")
         data = ds.load_expert_data(data_dir, towns=have, split=split)
-        src = f"{data_dir} ({split} split)"
+        if max_drives and max_drives > 0:  # bound the work: the last `max_drives` drives of each town
+            keep = np.zeros(len(data), bool)
+            for ti in np.unique(data.town):
+                ids = np.unique(data.drive[data.town == ti])[-max_drives:]
+                keep |= np.isin(data.drive, ids)
+            data = data.select(keep)
+        src = f"{data_dir} ({split} split" + (f", at most {max_drives} drives per town)" if max_drives else ")")
     s = cfg.vae.image_size
     if len(data) and tuple(data.frames.shape[1:]) != (s, s, 3):
         raise ValueError(f"held-out frames are {data.frames.shape[1:]}, the VAE expects ({s}, {s}, 3): "
@@ -270,10 +279,12 @@ def collision_rates(results: list[dict]) -> dict:
 
 
 def run_collision_sweep(cfg: Preset, towns_list, starts: int, calls: int, runs_dir: str, weights_dir=None,
-                        random_init: bool = False, resume: bool = False, progress: bool = True) -> list[dict]:
+                        random_init: bool = False, resume: bool = False, progress: bool = True,
+                        methods=("ours", "nomad")) -> list[dict]:
     from vanderer_jax.sweep import RunSpec, run_sweep
 
-    specs = [RunSpec(m, t, s) for t in towns_list for m in ("random", "nomad") for s in range(starts)]
+    strategies = [STRATEGY[m] for m in methods]
+    specs = [RunSpec(m, t, s) for t in towns_list for m in strategies for s in range(starts)]
     res = run_sweep(specs, cfg, runs_dir, calls, force=not resume, weights_dir=weights_dir,
                     random_init=random_init, keep_trace=False, progress=progress)
     # a resumed folder may hold runs of the other kind (random vs trained): never mix them
@@ -319,7 +330,8 @@ def markdown(res: dict) -> str:
 def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", default=None, help="data folder (vanderer collect); default: collect held-out drives")
     p.add_argument("--split", default="val", choices=("val", "all", "train"), help="split of --data to use")
-    p.add_argument("--drives-per-town", type=int, default=4, help="held-out expert drives per town (collected)")
+    p.add_argument("--drives-per-town", type=int, default=4,
+                   help="held-out expert drives per town (collected; with --data: at most this many are used)")
     p.add_argument("--drive-calls", type=int, default=80, help="policy calls per held-out drive (collected)")
     p.add_argument("--max-windows", type=int, default=200, help="evaluated windows per town (evenly spread)")
     p.add_argument("--img-dir", default=IMG_DIR, help="where the PNG figure goes (default docs/img)")
@@ -338,7 +350,11 @@ def main(argv=None) -> dict:
     p.add_argument("--runs-dir", default=None, help="per-run JSONs of the collision sweep "
                    "(default <out-dir>/runs_eval_policy_<preset>[_random-init])")
     p.add_argument("--resume", action="store_true", help="reuse finished collision runs in --runs-dir")
+    p.add_argument("--methods", default="ours,nomad", help="policies to evaluate: ours, nomad")
     args = p.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if not methods or any(m not in STRATEGY for m in methods):
+        raise ValueError(f"--methods must list some of {sorted(STRATEGY)}, got {args.methods!r}")
     from tqdm.auto import tqdm
 
     towns_list = ccs.parse_towns(args.towns)
@@ -346,7 +362,7 @@ def main(argv=None) -> dict:
     nets, cfg, winfo = ccs.load_nets(cfg, ["vae"], weights_dir=args.weights, random_init=args.random_init,
                                      seed=args.seed)
     data, src = heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
-                             progress=not args.quiet)
+                             progress=not args.quiet, max_drives=args.drives_per_town)
     present = town_names_present(data)
     key = jax.random.key(args.seed)
 
@@ -381,9 +397,13 @@ def main(argv=None) -> dict:
             continue
         target = window_targets(sub.poses, widx, H)
         offs = np.arange(-(F - 1), 1)
-        lat = ccs.encode(nets["vae"], cfg, sub.frames)
+        need = np.unique((widx[:, None] + offs).ravel())  # encode only the context frames used
+        lat = np.zeros((len(sub),) + tuple(cfg.vae.latent_shape), np.float32)
+        lat[need] = ccs.encode(nets["vae"], cfg, sub.frames[need])
         out = {}
         for kind, net, pcfg in (("ours", "policy", cfg.policy), ("nomad", "nomad", cfg.nomad)):
+            if kind not in methods:
+                continue
             n2, _, wi = ccs.load_nets(cfg, [net], town=t, weights_dir=args.weights, random_init=args.random_init,
                                       seed=args.seed)
             weights[f"{net}_{t}"] = wi[net]
@@ -401,13 +421,15 @@ def main(argv=None) -> dict:
         tag = "_random-init" if args.random_init else ""
         runs_dir = args.runs_dir or os.path.join(args.out_dir, f"runs_eval_policy_{args.preset}{tag}")
         results = run_collision_sweep(cfg, towns_list, args.pf_starts, args.pf_calls_per_start, runs_dir,
-                                      args.weights, args.random_init, args.resume, progress=not args.quiet)
+                                      args.weights, args.random_init, args.resume, progress=not args.quiet,
+                                      methods=methods)
         coll = collision_rates(results)
 
     res = {"preset": args.preset, "towns": towns_list, "data": src,
            "weights": "random-init" if args.random_init else weights,
            "device": ccs.device_name(), "git_commit": ccs.git_commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-           "settings": {"samples": args.samples, "horizon": H, "spacing_m": cfg.policy.waypoint_spacing,
+           "settings": {"methods": methods, "samples": args.samples, "horizon": H,
+                        "spacing_m": cfg.policy.waypoint_spacing,
                         "pf_starts": args.pf_starts, "pf_calls_per_start": args.pf_calls_per_start,
                         "max_windows": args.max_windows, "max_frames": args.max_frames,
                         "image_size": cfg.vae.image_size, "heldout_frames": len(data)},

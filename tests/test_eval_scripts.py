@@ -30,18 +30,39 @@ def _finite(x):
 
 
 def test_eval_policy_end_to_end(tmp_path, data_dir):
+    # ours only: NoMaD's EfficientNet takes ~10 s more to initialise and compile on a loaded 2-core
+    # CPU; its path is covered by test_nomad_min_over_samples_error below
     res = eval_policy.main(["--preset", "tiny", "--random-init", "--towns", "town02", "--data", data_dir,
                             "--max-windows", "4", "--max-frames", "8", "--recon-examples", "2",
-                            "--pf-calls-per-start", "0", "--out-dir", str(tmp_path), "--img-dir", str(tmp_path),
-                            "--quiet"])
+                            "--pf-calls-per-start", "0", "--methods", "ours", "--out-dir", str(tmp_path),
+                            "--img-dir", str(tmp_path), "--quiet"])
     for k in ("markdown", "json", "recon_png"):
         assert os.path.getsize(res["paths"][k]) > 0 and res["paths"][k].startswith(str(tmp_path))
     saved = json.load(open(res["paths"]["json"]))
     assert _finite(saved["vae"]["all"]["mean"]) and saved["vae"]["all"]["n"] == 8
-    for kind in ("ours", "nomad"):
-        e = saved["policy"]["town02"][kind]["min_fde"]
-        assert e["n"] == 4 and _finite(e["mean"]) and e["mean"] >= 0
-        assert e["mean"] <= saved["policy"]["town02"][kind]["mean_fde"]["mean"] + 1e-6  # min <= mean over samples
+    e = saved["policy"]["town02"]["ours"]["min_fde"]
+    assert e["n"] == 4 and _finite(e["mean"]) and e["mean"] >= 0
+    assert e["mean"] <= saved["policy"]["town02"]["ours"]["mean_fde"]["mean"] + 1e-6  # min <= mean over samples
+    assert "nomad" not in saved["policy"]["town02"]
+
+
+def test_nomad_min_over_samples_error(data_dir):
+    import jax
+
+    from vanderer_jax.data import dataset as ds
+
+    cfg = eval_policy.ccs.build_config("tiny")
+    nets, cfg, info = eval_policy.ccs.load_nets(cfg, ["nomad"], random_init=True)
+    assert info == {"nomad": "random-init"}
+    data, _ = eval_policy.heldout_data(cfg, ["town02"], data_dir, "val")
+    widx = ds.window_index(data.drive, data.step, cfg.nomad.context_frames, cfg.nomad.horizon)[:3]
+    ctx = data.frames[widx[:, None] + np.arange(-(cfg.nomad.context_frames - 1), 1)]
+    wp = eval_policy.sample_waypoints("nomad", nets["nomad"], cfg.nomad, ctx, jax.random.key(0), samples=5)
+    assert wp.shape == (3, 5, cfg.nomad.horizon, 2) and np.all(np.isfinite(wp))
+    target = eval_policy.window_targets(data.poses, widx, cfg.nomad.horizon)
+    e = eval_policy.final_errors(wp, target)
+    np.testing.assert_allclose(e["min"], np.linalg.norm(wp[:, :, -1] - target[:, None, -1], axis=-1).min(1))
+    assert np.all(e["min"] <= e["mean"] + 1e-6)
 
 
 def test_collision_rates_pool_runs():
