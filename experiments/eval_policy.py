@@ -10,7 +10,8 @@ no training run used, or the held-out split of a data folder given by --data):
   every held-out window (4 context frames + 8 future frames).
 * Collision rate: the policy driving alone (one random sample per call, strategy "random" for ours,
   "nomad" for NoMaD) for --pf-calls-per-start calls from --pf-starts start poses per town
-  (`sweep.run_sweep`); PF = 100 x collision onsets / policy calls, pooled over the starts.
+  (`explore.run_episode`, all towns and starts of a policy vmapped in one compiled program, starts
+  drawn as `sweep.run_sweep` draws them); PF = 100 x collision onsets / policy calls, pooled.
 
     python experiments/eval_policy.py --preset cpu                         # shipped weights
     python experiments/eval_policy.py --preset cpu --weights DIR --data DATA_DIR
@@ -278,17 +279,72 @@ def collision_rates(results: list[dict]) -> dict:
     return out
 
 
-def run_collision_sweep(cfg: Preset, towns_list, starts: int, calls: int, runs_dir: str, weights_dir=None,
-                        random_init: bool = False, resume: bool = False, progress: bool = True,
-                        methods=("ours", "nomad")) -> list[dict]:
-    from vanderer_jax.sweep import RunSpec, run_sweep
+class _FixedTownEnv:
+    """A view of a multi-town env whose `reset(rng)` starts in one (traced) town, so that
+    `explore.run_episode` can be vmapped over towns inside ONE compiled program."""
 
-    strategies = [STRATEGY[m] for m in methods]
-    specs = [RunSpec(m, t, s) for t in towns_list for m in strategies for s in range(starts)]
-    res = run_sweep(specs, cfg, runs_dir, calls, force=not resume, weights_dir=weights_dir,
-                    random_init=random_init, keep_trace=False, progress=progress)
-    # a resumed folder may hold runs of the other kind (random vs trained): never mix them
-    return [r for r in res if (r.get("weights") == "random-init") == bool(random_init)]
+    def __init__(self, env, town_index):
+        self._env, self._town = env, town_index
+
+    def reset(self, rng):
+        return self._env.reset(rng, town_index=self._town)
+
+    def step(self, state, action):
+        return self._env.step(state, action)
+
+    def __getattr__(self, name):  # everything else as the env has it
+        return getattr(self._env, name)
+
+
+def collision_episodes(cfg: Preset, env, params_by_town: list, town_index, seeds, calls: int):
+    """All (town, start) runs of one policy as one `jit(vmap(explore.run_episode))`: params are
+    stacked over runs (each town its own fine-tuned nets), the start of seed s is drawn with
+    `sweep.seed_keys(s)`, as `sweep.run_sweep` draws it. Returns the runs' final metrics (numpy)."""
+    from vanderer_jax import explore
+    from vanderer_jax.sweep import seed_keys
+
+    rk, pk = zip(*(seed_keys(int(s)) for s in seeds))
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *params_by_town)
+
+    def one(params, town, reset_key, key):
+        state, _, _ = explore.run_episode(params, cfg, _FixedTownEnv(env, town), key, calls, reset_key=reset_key)
+        return state.metrics
+
+    fn = jax.jit(jax.vmap(one))
+    metrics = fn(stacked, jnp.asarray(town_index, jnp.int32), jnp.stack(rk), jnp.stack(pk))
+    return jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+
+
+def run_collisions(cfg: Preset, towns_list, starts: int, calls: int, weights_dir=None, random_init: bool = False,
+                   methods=("ours", "nomad"), seed: int = 0, progress: bool = True) -> tuple[list[dict], dict]:
+    """The policy driving alone (one random sample per call) from `starts` start poses per town,
+    `calls` policy calls each: per-run result dicts (method = strategy name) and wall times."""
+    from tqdm.auto import tqdm
+
+    from vanderer_jax.env import make_env
+    from vanderer_jax.guidance import GuidanceParams
+
+    env = make_env(list(towns_list), cfg.env)
+    runs, walls = [], {}
+    for m in tqdm(methods, desc="collision runs", disable=not progress):
+        strategy, net = STRATEGY[m], {"ours": "policy", "nomad": "nomad"}[m]
+        mcfg = cfg.replace(guidance={"strategy": strategy})
+        plist, tix, seeds = [], [], []
+        for i, t in enumerate(towns_list):
+            nets, _, _ = ccs.load_nets(cfg, ["vae", net], town=t, weights_dir=weights_dir, random_init=random_init,
+                                       seed=seed)
+            gp = GuidanceParams(vae=nets["vae"], **{net: nets[net]})
+            for s in range(starts):
+                plist.append(gp)
+                tix.append(i)
+                seeds.append(s)
+        t0 = time.perf_counter()
+        metrics = collision_episodes(mcfg, env, plist, tix, seeds, calls)
+        walls[m] = time.perf_counter() - t0  # compile included
+        for j, (ti, s) in enumerate(zip(tix, seeds)):
+            runs.append({"method": strategy, "town": towns_list[ti], "seed": s,
+                         "metrics": {k: float(v[j]) for k, v in metrics.items()}})
+    return runs, walls
 
 
 # ============================================================================ report
@@ -347,9 +403,6 @@ def main(argv=None) -> dict:
     p.add_argument("--recon-examples", type=int, default=8)
     p.add_argument("--pf-starts", type=int, default=3, help="start poses per town for the collision rate")
     p.add_argument("--pf-calls-per-start", type=int, default=100, help="policy calls per start (0: skip)")
-    p.add_argument("--runs-dir", default=None, help="per-run JSONs of the collision sweep "
-                   "(default <out-dir>/runs_eval_policy_<preset>[_random-init])")
-    p.add_argument("--resume", action="store_true", help="reuse finished collision runs in --runs-dir")
     p.add_argument("--methods", default="ours,nomad", help="policies to evaluate: ours, nomad")
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -416,14 +469,12 @@ def main(argv=None) -> dict:
         pol[t] = out
 
     # --- collisions
-    coll = None
+    coll, coll_info = None, None
     if args.pf_calls_per_start > 0:
-        tag = "_random-init" if args.random_init else ""
-        runs_dir = args.runs_dir or os.path.join(args.out_dir, f"runs_eval_policy_{args.preset}{tag}")
-        results = run_collision_sweep(cfg, towns_list, args.pf_starts, args.pf_calls_per_start, runs_dir,
-                                      args.weights, args.random_init, args.resume, progress=not args.quiet,
-                                      methods=methods)
-        coll = collision_rates(results)
+        runs, walls = run_collisions(cfg, towns_list, args.pf_starts, args.pf_calls_per_start, args.weights,
+                                     args.random_init, methods, args.seed, progress=not args.quiet)
+        coll = collision_rates(runs)
+        coll_info = {"runs": runs, "wall_s_compile_included": walls}
 
     res = {"preset": args.preset, "towns": towns_list, "data": src,
            "weights": "random-init" if args.random_init else weights,
@@ -433,7 +484,8 @@ def main(argv=None) -> dict:
                         "pf_starts": args.pf_starts, "pf_calls_per_start": args.pf_calls_per_start,
                         "max_windows": args.max_windows, "max_frames": args.max_frames,
                         "image_size": cfg.vae.image_size, "heldout_frames": len(data)},
-           "vae": vae_res, "policy": pol, "collisions": coll, "paths": {"recon_png": recon_png}}
+           "vae": vae_res, "policy": pol, "collisions": coll,
+           "collision_runs": coll_info, "paths": {"recon_png": recon_png}}
     os.makedirs(args.out_dir, exist_ok=True)
     stem = os.path.join(args.out_dir, f"eval_policy_{args.preset}")
     md = markdown(res)
