@@ -38,7 +38,6 @@ curiosity_cost_<cost>_<preset>.png (novelty vs distance, coloured by category).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import json
 import math
@@ -749,6 +748,7 @@ def main(argv=None) -> dict:
                    help="policy calls between the last context frame and the probe (x ~5 m)")
     p.add_argument("--no-wm", action="store_true", help="rendered latents only (no world model)")
     p.add_argument("--timing-repeats", type=int, default=3)
+    p.add_argument("--tag", default="", help="suffix of the output file names (e.g. _offset4)")
     args = p.parse_args(argv)
     from tqdm.auto import tqdm
 
@@ -785,11 +785,11 @@ def main(argv=None) -> dict:
                                "dist_m": np.round(o["probes"]["dist"], 3), "novelty": o["scores"]} for o in outs},
     }
     os.makedirs(args.out_dir, exist_ok=True)
-    stem = os.path.join(args.out_dir, f"curiosity_cost_study_{args.preset}")
+    stem = os.path.join(args.out_dir, f"curiosity_cost_study_{args.preset}{args.tag}")
     md = markdown(res)
     write_text(stem + ".md", md)
     write_json(stem + ".json", res)
-    res["plots"] = scatter(outs, COSTS, os.path.join(args.out_dir, f"curiosity_cost_{{cost}}_{args.preset}.png"),
+    res["plots"] = scatter(outs, COSTS, os.path.join(args.out_dir, f"curiosity_cost_{{cost}}_{args.preset}{args.tag}.png"),
                            title=f"({args.preset}, {', '.join(towns_list)})")
     res["paths"] = {"markdown": stem + ".md", "json": stem + ".json"}
     if not args.quiet:

@@ -97,9 +97,30 @@ def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, s
                          content_hash=f"heldout-seed{seed}")
 
 
+def save_data(data_dir: str, data, cfg: Preset) -> dict:
+    """Write ExpertData as a data folder (`data.dataset` format: a shard per town + manifest), so
+    another script can reuse the same held-out drives with --data DIR --split all."""
+    from vanderer_jax.data import dataset as ds
+
+    m = ds.new_manifest(cfg.env.image_size, list(data.town_names), json_safe(dataclasses.asdict(cfg.env)),
+                        {"heldout": data.content_hash})
+    for i, t in enumerate(data.town_names):
+        sel = data.town == i
+        m = ds.add_shard(m, ds.write_shard(data_dir, t, 0, i, data.frames[sel], data.poses[sel],
+                                           (data.drive[sel] % ds.DRIVE_STRIDE).astype(np.int32), data.step[sel]))
+    ds.write_manifest(data_dir, m)
+    return m
+
+
+def json_safe(d):
+    import json
+
+    return json.loads(json.dumps(d))
+
+
 def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: str = "val",
                  drives_per_town: int = 4, calls: int = 80, seed: int = HELDOUT_SEED, progress: bool = True,
-                 max_drives: int | None = None):
+                 max_drives: int | None = None, save_to: str | None = None):
     """(ExpertData of the held-out drives, description). With `data_dir`: its `split` of the towns
     it has among `towns_list` (the last `max_drives` drives of each town when given); else freshly
     collected expert drives."""
@@ -108,6 +129,8 @@ def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: st
     if data_dir is None:
         data = collect_heldout(cfg, towns_list, drives_per_town, calls, seed, progress)
         src = f"collected: {drives_per_town} expert drives x {calls} calls per town, start-pose seed {seed}"
+        if save_to:
+            save_data(save_to, data, cfg)
     else:
         m = ds.read_manifest(data_dir)
         have = [t for t in towns_list if t in m["towns"] and any(r["town"] == t for r in m["shards"])]
@@ -391,6 +414,8 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--drive-calls", type=int, default=80, help="policy calls per held-out drive (collected)")
     p.add_argument("--max-windows", type=int, default=200, help="evaluated windows per town (evenly spread)")
     p.add_argument("--img-dir", default=IMG_DIR, help="where the PNG figure goes (default docs/img)")
+    p.add_argument("--save-data", default=None, help="write the collected held-out drives to this data folder "
+                   "(reuse them with --data DIR --split all)")
 
 
 def main(argv=None) -> dict:
@@ -415,7 +440,7 @@ def main(argv=None) -> dict:
     nets, cfg, winfo = ccs.load_nets(cfg, ["vae"], weights_dir=args.weights, random_init=args.random_init,
                                      seed=args.seed)
     data, src = heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
-                             progress=not args.quiet, max_drives=args.drives_per_town)
+                             progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data)
     present = town_names_present(data)
     key = jax.random.key(args.seed)
 

@@ -214,7 +214,7 @@ def main(argv=None) -> dict:
                                      random_init=args.random_init, seed=args.seed)
     weights = dict(winfo)
     data, src = ep.heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
-                                progress=not args.quiet, max_drives=args.drives_per_town)
+                                progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data)
     present = ep.town_names_present(data)
     key = jax.random.key(args.seed)
     F = cfg.world_model.context_frames
