@@ -266,7 +266,8 @@ def _cpu() -> Preset:
         policy=PolicyConfig(width=128, depth=4, heads=4, down_dims=(32, 64, 128), time_embed_dim=128),
         nomad=NoMaDConfig(width_mult=0.5, depth_mult=0.5, encoding_size=128, depth=2,
                           down_dims=(32, 64, 128), time_embed_dim=128),
-        world_model=WorldModelConfig(width=192, depth=6, heads=4, sample_steps=3),
+        # trained on the 2-core CPU (no GPU time was left for it): small enough to train in ~25 min
+        world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3),
         guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=1, rollout_stride=4,
                                 db_capacity=128),
     )
