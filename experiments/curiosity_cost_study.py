@@ -67,6 +67,7 @@ COLORS = {"revisit": "tab:green", "turned": "tab:olive", "other_lane": "tab:cyan
           "opposite": "tab:blue", "cross_street": "tab:orange", "other_streets": "tab:red"}
 SOURCES = ("vae", "wm")
 FAR_M = 50.0  # "places > 50 m away" of the AUC
+VISITED = ("revisit", "turned", "other_lane", "opposite")  # views of the visited street itself
 DIST_BINS = (10.0, 25.0, 50.0, 100.0, 200.0, 300.0)  # strata of the other_streets probes
 
 
@@ -116,7 +117,8 @@ def roc_auc(negatives, positives) -> float:
 
 
 def probe_metrics(novelty, dist, category) -> dict:
-    """rho(novelty, dist), AUC(revisit vs dist > FAR_M) and per-category means of one score."""
+    """rho(novelty, dist), AUC(revisit vs dist > FAR_M), AUC(any view of the visited street:
+    revisit, turned, other lane, opposite vs dist > FAR_M) and per-category means of one score."""
     novelty = np.asarray(novelty, np.float64)
     dist = np.asarray(dist, np.float64)
     category = np.asarray(category)
@@ -126,7 +128,9 @@ def probe_metrics(novelty, dist, category) -> dict:
     for c in CATEGORIES:
         v = novelty[(category == c) & np.isfinite(novelty)]
         cat[c] = float(v.mean()) if v.size else float("nan")
+    seen = novelty[np.isin(category, VISITED)]
     return {"spearman_rho": spearman(novelty, dist), "auc_revisit_vs_far": roc_auc(neg, pos),
+            "auc_visited_vs_far": roc_auc(seen, pos),
             "n_revisit": int(neg.size), "n_far": int(pos.size), "category_mean": cat,
             "nonfinite": int(np.sum(~np.isfinite(novelty)))}
 
@@ -603,9 +607,10 @@ def markdown(res: dict) -> str:
              f"heading, the last {st['wm_offset']} policy call(s) before it. Weights: {res['weights']}. "
              f"Device: {res['device']}. {res['date']}, commit {res['git_commit'][:10]}.", "",
              f"rho = Spearman(novelty, distance to the nearest database pose); AUC = ROC-AUC of novelty, "
-             f"same-heading revisits vs places > {FAR_M:g} m away. Columns after AUC: mean novelty per "
-             "probe category (pooled over towns).", ""]
-    head = ["cost", "query", "rho", "AUC"] + [LABELS[c] for c in CATEGORIES]
+             f"same-heading revisits vs places > {FAR_M:g} m away; AUC seen = the same for every view of the "
+             "visited street (same place, turned, other lane, opposite heading) vs places > "
+             f"{FAR_M:g} m away. Then the mean novelty per probe category (pooled over towns).", ""]
+    head = ["cost", "query", "rho", "AUC", "AUC seen"] + [LABELS[c] for c in CATEGORIES]
     timing = res.get("timing", {})
     for be in timing:
         head.append(f"{be.upper()} us/pair")
@@ -614,7 +619,7 @@ def markdown(res: dict) -> str:
         for s in pooled:
             m = pooled[s][c]
             row = [f"`{c}`" + (" (literal)" if c == "paper" else ""), "rendered (VAE)" if s == "vae" else "world model",
-                   _f(m["spearman_rho"]), _f(m["auc_revisit_vs_far"])]
+                   _f(m["spearman_rho"]), _f(m["auc_revisit_vs_far"]), _f(m["auc_visited_vs_far"])]
             row += [_f(m["category_mean"].get(k), 3) for k in CATEGORIES]
             for be in timing:
                 row.append(_f(timing[be]["us_per_pair"][c], 1))
@@ -629,8 +634,12 @@ def markdown(res: dict) -> str:
         lines.append("| " + " | ".join(row) + " |")
     rec = res["recommended_default"]
     src = "world-model predictions" if "wm" in pooled else "rendered latents (no world model run)"
+    key_src = "wm" if "wm" in pooled else "vae"
+    best = {k: max(costs, key=lambda c: np.nan_to_num(pooled[key_src][c][k], nan=-9.0))
+            for k in ("spearman_rho", "auc_visited_vs_far")}
     lines += ["", f"**Recommended default cost: `{rec}`** (best AUC on {src}, ties broken by rho). "
-              f"Current `GuidanceConfig().cost`: `{res['current_default']}`.", ""]
+              f"Current `GuidanceConfig().cost`: `{res['current_default']}`. On the same queries the best rho is "
+              f"`{best['spearman_rho']}`'s and the best AUC seen `{best['auc_visited_vs_far']}`'s.", ""]
     if res["weights"] == "random-init":
         lines += ["*Random-init nets: a smoke test of the pipeline, not a result.*", ""]
     return "\n".join(lines)
