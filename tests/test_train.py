@@ -177,7 +177,7 @@ def _device_run(tmp_path, stages, extra=()):
     ds.write_synthetic(data, ["town01", "town02"], 4, 24, 32, all_towns=list(TOWN_NAMES))
     out = str(tmp_path / "out")
     cmd = [sys.executable, os.path.join(ROOT, "scripts", "device_train.py"), "--preset", "tiny",
-           "--budget-s", "60", "--guard-grace-s", "400", "--data", data, "--out", out,
+           "--budget-s", "400", "--max-steps", "10", "--data", data, "--out", out,
            "--towns", "town01,town02", "--stages", stages, *extra]
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -194,7 +194,7 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert len(files) <= 8 and all(os.path.getsize(os.path.join(out, f)) < 16 * 2 ** 20 for f in files)
     man = json.load(open(os.path.join(out, "manifest.json")))
     assert man["done"] and man["nets"]["vae"]["scale_factor"] > 0
-    for k in ("vae", "policy", "world_model", "policy_town01", "policy_town02"):
+    for k in ("vae", "policy", "policy_town01", "policy_town02", "world_model"):
         n = man["nets"][k]
         assert n["data_hash"] and n["town_hash"] and n["device"] and n["steps"] > 0
         assert np.isfinite(n["final_loss"])

@@ -176,7 +176,8 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
             st = stats[t]
             st["cars"] += len(sel)
             st["kept_frames"] += rec["frames"]
-            st["cut_drives"] += int(np.sum(kept["kept"] < calls))
+            st["cut_drives"] += int(np.sum(~alive[:, sel].all(0)))  # ended by a collision / stall / detour
+            st["calls"] = int(rgb.shape[0])
         ds.write_manifest(out, manifest)
         if not progress:
             log(f"collect: round {r} ({len(active)} towns, {batch} cars x {rgb.shape[0]} calls) in "
