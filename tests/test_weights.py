@@ -1,0 +1,51 @@
+"""The shipped weights: they load into the cpu preset, fit its configs, match today's towns."""
+
+import json
+import os
+
+import jax
+import pytest
+
+from vanderer_jax import pretrained
+from vanderer_jax import weights as W
+from vanderer_jax.config import get_preset
+from vanderer_jax.data.collect import town_hash
+from vanderer_jax.env.towns import TOWN_NAMES
+
+SHIPPED = sorted(p[: -len(".msgpack")] for p in os.listdir(W.WEIGHTS_DIR) if p.endswith(".msgpack"))
+CPU = get_preset("cpu")
+
+
+def _manifest(name):
+    with open(os.path.join(W.WEIGHTS_DIR, f"{name}.json")) as f:
+        return json.load(f)
+
+
+def test_weights_are_shipped_and_small():
+    assert {"vae", "policy"} <= set(SHIPPED), SHIPPED
+    total = sum(os.path.getsize(os.path.join(W.WEIGHTS_DIR, f"{n}.msgpack")) for n in SHIPPED)
+    assert total <= 40 * 2**20, f"shipped weights take {total / 2**20:.1f} MB > 40 MB"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_towns_unchanged_under_shipped_weights(name):
+    """Weights trained on other towns would silently be wrong: the town definitions' hash must match."""
+    m = _manifest(name)
+    assert m["town_hash"] == town_hash(TOWN_NAMES), (
+        f"{name}: the towns changed since these weights were trained; retrain them")
+
+
+def test_shipped_weights_load_with_their_configs():
+    strategy = "vanderer" if "world_model" in SHIPPED else "random"
+    params, cfg, manifests = pretrained.load_params(CPU, strategy, town="town01")
+    assert cfg.vae.scale_factor == pytest.approx(manifests["vae"]["scale_factor"])
+    assert params.policy is not None
+    assert manifests["policy"].get("town") == "town01"  # the per-town fine-tune, not the base
+    if strategy == "vanderer":
+        assert params.world_model is not None
+
+
+def test_a_config_mismatch_names_the_file():
+    tmpl = pretrained.random_params(get_preset("tiny"), jax.random.key(0), "random")
+    with pytest.raises(ValueError, match="policy"):
+        W.load_weights("policy", tmpl.policy, expected_config=get_preset("tiny").policy)
