@@ -404,7 +404,11 @@ def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, e
         return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state)
 
     if batched:
-        fn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))
+        vfn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))
+
+        def fn(params, frames, memory, key, env_state=None):
+            return vfn(params, frames, memory, key, env_state)
+
     return jax.jit(fn, donate_argnums=(2,) if donate else ())
 
 
