@@ -68,6 +68,7 @@ COLORS = {"revisit": "tab:green", "turned": "tab:olive", "other_lane": "tab:cyan
 SOURCES = ("vae", "wm")
 FAR_M = 50.0  # "places > 50 m away" of the AUC
 VISITED = ("revisit", "turned", "other_lane", "opposite")  # views of the visited street itself
+WM_SIGNAL_AUC = 0.6  # below this best AUC on world-model predictions, the recommendation is flagged
 DIST_BINS = (10.0, 25.0, 50.0, 100.0, 200.0, 300.0)  # strata of the other_streets probes
 
 
@@ -215,6 +216,16 @@ def load_nets(cfg: Preset, names, town: str | None = None, weights_dir: str | No
             if scale:
                 cfg = cfg.replace(vae={"scale_factor": float(scale)})
     return out, cfg, info
+
+
+def with_sample_steps(cfg: Preset, steps: int | None) -> Preset:
+    """cfg with WorldModelConfig.sample_steps = steps (None: unchanged). Applied after loading the
+    weights: the number of DDIM steps is a sampling choice, not part of the trained net."""
+    if not steps:
+        return cfg
+    if steps > cfg.world_model.num_train_timesteps:
+        raise ValueError(f"--wm-sample-steps must be <= {cfg.world_model.num_train_timesteps}")
+    return cfg.replace(world_model={"sample_steps": int(steps)})
 
 
 def weights_available(names=("vae",), weights_dir: str | None = None) -> bool:
@@ -604,7 +615,7 @@ def markdown(res: dict) -> str:
              f"Towns: {', '.join(res['towns'])}. Route ~{st['route_m']:.0f} m per town, database = VAE latents "
              f"every {st['db_spacing_m']:g} m along it; {st['probes_per_category']} probes per category; "
              f"{st['image_size']}px renders. World-model queries: context of 4 real frames along the probe's "
-             f"heading, the last {st['wm_offset']} policy call(s) before it. Weights: {res['weights']}. "
+             f"heading, the last {st['wm_offset']} policy call(s) before it, {st.get('wm_sample_steps', '?')} DDIM steps. Weights: {res['weights']}. "
              f"Device: {res['device']}. {res['date']}, commit {res['git_commit'][:10]}.", "",
              f"rho = Spearman(novelty, distance to the nearest database pose); AUC = ROC-AUC of novelty, "
              f"same-heading revisits vs places > {FAR_M:g} m away; AUC seen = the same for every view of the "
@@ -634,6 +645,8 @@ def markdown(res: dict) -> str:
         lines.append("| " + " | ".join(row) + " |")
     rec = res["recommended_default"]
     src = "world-model predictions" if "wm" in pooled else "rendered latents (no world model run)"
+    if res.get("warning"):
+        lines += ["", f"**Warning:** {res['warning']}"]
     key_src = "wm" if "wm" in pooled else "vae"
     best = {k: max(costs, key=lambda c: np.nan_to_num(pooled[key_src][c][k], nan=-9.0))
             for k in ("spearman_rho", "auc_visited_vs_far")}
@@ -756,6 +769,8 @@ def main(argv=None) -> dict:
     p.add_argument("--wm-offset", type=int, default=1,
                    help="policy calls between the last context frame and the probe (x ~5 m)")
     p.add_argument("--no-wm", action="store_true", help="rendered latents only (no world model)")
+    p.add_argument("--wm-sample-steps", type=int, default=None,
+                   help="override WorldModelConfig.sample_steps (DDIM steps per prediction) after loading")
     p.add_argument("--timing-repeats", type=int, default=3)
     p.add_argument("--tag", default="", help="suffix of the output file names (e.g. _offset4)")
     args = p.parse_args(argv)
@@ -767,6 +782,7 @@ def main(argv=None) -> dict:
         raise ValueError(f"--wm-offset must be in 1..{cfg.world_model.max_offset} (WorldModelConfig.max_offset)")
     names = ["vae"] + ([] if args.no_wm else ["world_model"])
     nets, cfg, winfo = load_nets(cfg, names, weights_dir=args.weights, random_init=args.random_init, seed=args.seed)
+    cfg = with_sample_steps(cfg, args.wm_sample_steps)
     renderer = Renderer(towns_list, cfg.env)
     outs = []
     for t in tqdm(towns_list, desc="towns", disable=args.quiet):
@@ -776,18 +792,27 @@ def main(argv=None) -> dict:
     per_town, pooled = summarize(outs)
     timing = time_costs(outs[0]["probe_latents"], outs[0]["db_latents"], cfg, repeats=args.timing_repeats)
     rec = recommend(pooled, "wm" if "wm" in pooled else "vae")
+    rec_vae = recommend(pooled, "vae")
+    warning = None
+    if "wm" in pooled:
+        best_wm = max(np.nan_to_num(pooled["wm"][c]["auc_revisit_vs_far"], nan=0.0) for c in COSTS)
+        if best_wm < WM_SIGNAL_AUC:
+            warning = (f"no cost separates revisits from far places on world-model predictions (best AUC "
+                       f"{best_wm:.2f} < {WM_SIGNAL_AUC}): the predictions carry no place signal, so the "
+                       f"recommendation above is not meaningful; on rendered latents the rule picks `{rec_vae}`.")
     weights = "random-init" if args.random_init else winfo
     res = {
         "preset": args.preset, "towns": towns_list, "costs": list(COSTS),
         "settings": {"route_m": args.route_m, "db_spacing_m": args.db_spacing,
                      "probes_per_category": args.probes_per_category, "image_size": cfg.vae.image_size,
-                     "wm_offset": args.wm_offset, "top_k": cfg.guidance.top_k(cfg.vae.latent_size ** 2),
+                     "wm_offset": args.wm_offset, "wm_sample_steps": cfg.world_model.sample_steps, "top_k": cfg.guidance.top_k(cfg.vae.latent_size ** 2),
                      "match_stride": cfg.guidance.match_stride, "seed": args.seed, "far_m": FAR_M,
                      "vae_scale_factor": cfg.vae.scale_factor},
         "weights": weights, "device": device_name(), "git_commit": git_commit(),
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "pooled": pooled, "per_town": per_town, "timing": timing,
-        "recommended_default": rec, "current_default": GuidanceConfig().cost,
+        "recommended_default": rec, "recommended_on_rendered": rec_vae, "warning": warning,
+        "current_default": GuidanceConfig().cost,
         "towns_info": {o["town"]: {"db_frames": o["db_frames"], "route_m": o["route_m"], "counts": o["counts"],
                                    **o["info"]} for o in outs},
         "probes": {o["town"]: {"poses": np.round(o["probes"]["poses"], 3), "category": o["probes"]["category"],
@@ -804,6 +829,8 @@ def main(argv=None) -> dict:
     if not args.quiet:
         print(md)
     print(f"recommended default cost: {rec} (current GuidanceConfig().cost = {GuidanceConfig().cost})")
+    if warning:
+        print("WARNING:", warning)
     print(f"wrote {stem}.md, {stem}.json and {len(res['plots'])} plots")
     return res
 

@@ -149,7 +149,8 @@ def markdown(res: dict) -> str:
     st = res["settings"]
     lines = [f"# The navigation world model ({res['preset']} preset)", "",
              f"Held-out data: {res['data']}. Weights: {res['weights']}. Device: {res['device']}. "
-             f"{res['date']}, commit {res['git_commit'][:10]}.", "",
+             f"{res['date']}, commit {res['git_commit'][:10]}. World model: {st['sample_steps']} DDIM steps per "
+             f"prediction, rollout stride {st['rollout_stride']}.", "",
              "## (a) Predicted vs real latent", "",
              f"Mean over held-out windows (pooled over towns). patch distance = `matching.patch_distance` "
              f"(the paper's cost, top_k = {st['top_k']}); `{res['default_cost']}` = the default cost's distance. "
@@ -197,6 +198,8 @@ def main(argv=None) -> dict:
                    help="policy candidates per state (default GuidanceConfig.num_candidates of the preset)")
     p.add_argument("--min-db-calls", type=int, default=8, help="(c): states at least this far into their drive")
     p.add_argument("--mean-frames", type=int, default=2000, help="frames for the mean-latent baseline")
+    p.add_argument("--wm-sample-steps", type=int, default=None,
+                   help="override WorldModelConfig.sample_steps (DDIM steps per prediction) after loading")
     args = p.parse_args(argv)
     from tqdm.auto import tqdm
 
@@ -212,6 +215,7 @@ def main(argv=None) -> dict:
         raise ValueError(f"--offsets {bad} outside 1..{cfg.world_model.max_offset} (WorldModelConfig.max_offset)")
     nets, cfg, winfo = ccs.load_nets(cfg, ["vae", "world_model"], weights_dir=args.weights,
                                      random_init=args.random_init, seed=args.seed)
+    cfg = ccs.with_sample_steps(cfg, args.wm_sample_steps)
     weights = dict(winfo)
     data, src = ep.heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
                                 progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data)
