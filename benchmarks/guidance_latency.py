@@ -27,6 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vanderer_jax import guidance, pretrained  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
+from vanderer_jax.machine import cpu_name  # noqa: E402
 
 # Dense bf16 peak of the cards we are lent (FLOP/s), for the utilisation column.
 PEAK_FLOPS = {"H100": 989e12, "H200": 989e12}
@@ -35,14 +36,7 @@ PEAK_FLOPS = {"H100": 989e12, "H200": 989e12}
 def device_name() -> str:
     d = jax.devices()[0]
     if d.platform == "cpu":
-        cpu = "cpu"
-        try:
-            for line in open("/proc/cpuinfo"):
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-        except OSError:
-            pass
+        cpu = cpu_name()
         return f"cpu: {cpu} x{os.cpu_count()}"
     return f"{d.platform}: {d.device_kind}"
 

@@ -15,23 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import sys
 import time
 
 import numpy as np
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 # ---------------------------------------------------------------- numpy baseline
@@ -91,6 +79,7 @@ def main(argv=None) -> int:
     import jax
 
     from vanderer_jax import matching
+    from vanderer_jax.machine import cpu_name
 
     P = args.size * args.size
     k = args.top_k or max(1, round(0.32 * P))

@@ -14,6 +14,8 @@ import time
 
 import numpy as np
 
+from vanderer_jax.machine import cpu_name
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from vanderer_jax.config import COSTS, GuidanceConfig
@@ -45,17 +47,6 @@ def _time(fn, args, repeats: int):
         jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     return compile_s, 1e3 * float(np.median(times))
-
-
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown cpu"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
 
     dev = jax.devices()[0]
     print(f"device: {jax.default_backend()} ({getattr(dev, 'device_kind', dev.platform)}); "
-          f"cpu: {_cpu_name()} ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}); jax {jax.__version__}; "
+          f"cpu: {cpu_name()} ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}); jax {jax.__version__}; "
           f"compilation cache {'on' if args.use_cache else 'off'}; median of {args.repeats}")
     width = max(len(r[0]) for r in rows)
     print(f"{'kernel':{width}s}  {'compile s':>9s}  {'median ms':>9s}")

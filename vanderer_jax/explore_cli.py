@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 
 from vanderer_jax.config import STRATEGIES, get_preset
+from vanderer_jax.machine import machine_name
 
 METHOD_ALIASES = {"nomad_star": "random", "dp_rnd": "rnd", "no_guidance": "greedy"}
 
@@ -43,21 +43,6 @@ def git_commit() -> str:
                               timeout=5).stdout.strip() or "unknown"
     except Exception:
         return "unknown"
-
-
-def machine_name() -> str:
-    import jax
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)} / {cpu} x{os.cpu_count()}"
 
 
 def check_out_dir(out: str, overwrite: bool) -> None:

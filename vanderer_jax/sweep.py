@@ -92,7 +92,8 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
     from tqdm.auto import tqdm
 
     from vanderer_jax.env import make_env as default_make_env
-    from vanderer_jax.explore_cli import git_commit, machine_name
+    from vanderer_jax.explore_cli import git_commit
+    from vanderer_jax.machine import machine_name
 
     make_env = make_env or default_make_env
     todo = pending(specs, out_dir, force)
