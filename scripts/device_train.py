@@ -119,21 +119,21 @@ class Run:
             f.write(json.dumps({"event": True, "time_s": round(time.time() - T0, 2), **kw}) + "\n")
 
     def write_manifest(self):
-        from vanderer_jax.data.dataset import atomic_write_json
+        from vanderer_jax.atomic import atomic_write_json
         from vanderer_jax.train.checkpoint import config_dict
 
         self.manifest["elapsed_s"] = round(time.time() - T0, 2)
         atomic_write_json(os.path.join(self.out, "manifest.json"), config_dict(self.manifest))
 
     def write_pack(self, name: str, tree) -> dict:
-        from vanderer_jax.data.dataset import _atomic_write_bytes
+        from vanderer_jax.atomic import atomic_write_bytes
         from vanderer_jax.train.trainers import to_msgpack
 
         data = to_msgpack(tree)
         if len(data) > MAX_FILE:
             raise ValueError(f"{name}: {len(data) / 2**20:.1f} MiB exceeds the 16 MiB a device file may have; "
                              "use a smaller preset or --store-dtype float16")
-        _atomic_write_bytes(os.path.join(self.out, name), lambda f: f.write(data))
+        atomic_write_bytes(os.path.join(self.out, name), data)
         return {"file": name, "sha256": hashlib.sha256(data).hexdigest(), "num_bytes": len(data)}
 
 

@@ -14,6 +14,7 @@ import sys
 import time
 
 from vanderer_jax.config import STRATEGIES, get_preset
+from vanderer_jax.atomic import atomic_write_json
 from vanderer_jax.machine import machine_name
 
 METHOD_ALIASES = {"nomad_star": "random", "dp_rnd": "rnd", "no_guidance": "greedy"}
@@ -107,10 +108,7 @@ def run(args) -> int:
     maps.save_png(img, os.path.join(args.out, "map.png"))
     if args.video:
         write_video(os.path.join(args.out, "video.mp4"), video, town, positions, cfg)
-    tmp = os.path.join(args.out, "metrics.json.tmp")
-    with open(tmp, "w") as f:
-        json.dump(metrics, f, indent=2)
-    os.replace(tmp, os.path.join(args.out, "metrics.json"))
+    atomic_write_json(os.path.join(args.out, "metrics.json"), metrics, indent=2, sort_keys=False)
     print(json.dumps({k: metrics[k] for k in ("area_m2", "path_length_m", "apl_m", "pf_percent",
                                                "policy_calls", "policy_call_s_median")}, indent=2))
     print(f"wrote {args.out}/metrics.json, trajectory.npz, map.png" + (", video.mp4" if args.video else ""))

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vanderer_jax import explore, pretrained
+from vanderer_jax.atomic import atomic_write_json
 from vanderer_jax.config import Preset
 
 
@@ -40,14 +41,6 @@ class RunSpec(NamedTuple):
 
 def result_path(out_dir: str, spec: RunSpec) -> str:
     return os.path.join(out_dir, f"{spec.run_id}.json")
-
-
-def write_json_atomic(path: str, obj) -> None:
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def seed_keys(seed: int):
@@ -135,7 +128,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                     "guided": trace.guided[i].astype(int).tolist(),
                     "executed_novelty": None,
                 }
-            write_json_atomic(result_path(out_dir, spec), res)
+            atomic_write_json(result_path(out_dir, spec), res, sort_keys=False)
             bar.update(1)
     bar.close()
     return [json.load(open(result_path(out_dir, s))) for s in specs if os.path.exists(result_path(out_dir, s))]

@@ -40,12 +40,13 @@ import hashlib
 import json
 import math
 import os
-import tempfile
-from typing import Any, Iterable
+from typing import Iterable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vanderer_jax.atomic import atomic_write, atomic_write_json
 
 FORMAT = "vanderer-expert-v1"
 MANIFEST = "manifest.json"
@@ -68,26 +69,6 @@ def arrays_hash(arrays: dict[str, np.ndarray]) -> str:
         h.update(str(a.shape).encode())
         h.update(memoryview(a).cast("B"))
     return h.hexdigest()
-
-
-def _atomic_write_bytes(path: str, write_fn) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def atomic_write_json(path: str, obj: Any) -> None:
-    _atomic_write_bytes(path, lambda f: f.write(json.dumps(obj, indent=1, sort_keys=True).encode()))
 
 
 def validate_shard_arrays(frames, poses, drive, step) -> None:
@@ -115,7 +96,7 @@ def write_shard(data_dir: str, town: str, index: int, town_id: int, frames, pose
     validate_shard_arrays(arrays["frames"], arrays["poses"], arrays["drive"], arrays["step"])
     name = shard_name(town, index)
     save = np.savez_compressed if compress else np.savez
-    _atomic_write_bytes(os.path.join(data_dir, name), lambda f: save(f, **arrays))
+    atomic_write(os.path.join(data_dir, name), lambda f: save(f, **arrays))
     return {"file": name, "town": town, "index": int(index), "town_id": int(town_id),
             "frames": int(arrays["frames"].shape[0]),
             "drives": int(np.unique(arrays["drive"]).size),

@@ -19,14 +19,14 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 from flax import serialization, traverse_util
+
+from vanderer_jax.atomic import atomic_write_bytes
 
 FORMAT = "flax-msgpack/1"
 
@@ -71,21 +71,6 @@ def _flat_state(tree) -> dict[str, Any]:
     return {"/".join(str(k) for k in key): v for key, v in traverse_util.flatten_dict(state).items()}
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_params(path, params, manifest: dict | None = None) -> Path:
     """Write `params` to `path` (msgpack) and the manifest to `manifest_path(path)`. Returns path."""
     path = Path(path)
@@ -101,8 +86,8 @@ def save_params(path, params, manifest: dict | None = None) -> Path:
         param_count=int(sum(math.prod(_shape(v)) for v in flat.values())),
         tree={k: [list(_shape(v)), str(np.asarray(v).dtype)] for k, v in flat.items()},
     )
-    _atomic_write(path, data)
-    _atomic_write(manifest_path(path), (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, data)
+    atomic_write_bytes(manifest_path(path), (json.dumps(man, indent=1, sort_keys=True) + "\n").encode())
     return path
 
 

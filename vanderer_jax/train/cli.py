@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 
+from vanderer_jax.atomic import atomic_write
+
 NETS = ("vae", "policy", "nomad", "world_model")
 
 
@@ -76,7 +78,7 @@ def _latents(vae_params, vcfg, vae_sha: str, data, split: str, out: str, data_ha
         if lat.shape[0] == len(data):
             return lat
     lat = ds.encode_latents(vae_params, vcfg, data.frames, chunk=256)
-    ds._atomic_write_bytes(path, lambda f: np.savez(f, latents=lat))
+    atomic_write(path, lambda f: np.savez(f, latents=lat))
     return lat
 
 
