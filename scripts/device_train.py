@@ -78,6 +78,9 @@ def parse(argv=None):
     p.add_argument("--chunk-calls", type=int, default=50)
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
+    p.add_argument("--vae-from", default=None,
+                   help="without the vae stage: encode with the VAE shipped in this weights folder "
+                        "(e.g. vanderer_jax/weights) instead of training one")
     p.add_argument("--store-dtype", default="float16", choices=("float16", "float32"))
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--batch-size", type=int, default=None, help="override every net's batch size")
@@ -324,9 +327,22 @@ def main_train(args) -> int:
 
     need_latents = any(s in plan for s in ("policy", "world_model"))
     lat_train = lat_val = None
+    vae_extra = {}
+    if need_latents and vae_params is None and args.vae_from:
+        from vanderer_jax import weights as W
+        from vanderer_jax.nets import vae as vae_net
+        vae_params, vm = W.load_weights("vae", vae_net.init_vae(jax.random.PRNGKey(0), vcfg),
+                                        weights_dir=args.vae_from)
+        scale = vm.get("scale_factor") or (vm.get("config") or {}).get("scale_factor")
+        vcfg = dataclasses.replace(vcfg, scale_factor=float(scale))
+        vae_extra = {"vae_sha256": vm.get("sha256"), "vae_from": args.vae_from}
+        if vm.get("town_hash") != run.manifest["town_hash"]:
+            raise ValueError(f"the VAE in {args.vae_from} was trained on other towns "
+                             f"({vm.get('town_hash')} != {run.manifest['town_hash']})")
+        log(f"vae: loaded from {args.vae_from} (scale factor {vcfg.scale_factor:.4f})")
     if need_latents:
         if vae_params is None:
-            raise RuntimeError("the policy / world model need the VAE stage in the same run")
+            raise RuntimeError("the policy / world model need the VAE stage in the same run (or --vae-from)")
         t = time.time()
         lat_train = ds.encode_latents(vae_params, vcfg, train.frames, chunk=enc_chunk)
         lat_val = ds.encode_latents(vae_params, vcfg, val.frames, chunk=enc_chunk)
@@ -412,7 +428,8 @@ def main_train(args) -> int:
                                    seed=args.seed)
         stored = tr.params_as_stored(res.params, args.store_dtype)
         rec = run.write_pack("world_model.msgpack", {"params": stored})
-        run.manifest["nets"]["world_model"] = {**common("world_model", wcfg, res.info, stored_val(res, stored)), **rec}
+        run.manifest["nets"]["world_model"] = {**common("world_model", wcfg, res.info, stored_val(res, stored),
+                                                        vae_extra), **rec}
         dt = time.time() - t
         run.manifest["stages"]["world_model"] = {"s": round(dt, 2)}
         log(f"world_model: {res.info['steps']} steps ({res.info['epochs']} epochs) in {dt:.1f}s "

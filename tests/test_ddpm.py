@@ -247,3 +247,42 @@ def test_matches_diffusers_step_for_step():
         xt = sched.step(torch.from_numpy(eps), t, xt, generator=torch.Generator().manual_seed(i)).prev_sample
         x = np.asarray(ddpm.step(s, jnp.asarray(eps), t, jnp.asarray(x), jnp.asarray(z)))
         np.testing.assert_allclose(x, xt.numpy(), atol=2e-6, rtol=2e-6)
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "sample", "v_prediction"])
+def test_ddim_oracle_recovers_x0_for_each_prediction_type(prediction_type):
+    T, n = 1000, 3
+    s = ddpm.make_schedule(T, "linear")
+    x0 = jnp.asarray(_rand(8, (6, 8, 2), 0.5))
+    x_T = jnp.asarray(_rand(9, (6, 8, 2)))  # pure noise: the oracle must still land on x0
+
+    out = ddpm.ddim_sample(s, lambda x, t: _traced_oracle(s, x0, x, t, prediction_type),
+                           x_T, n, prediction_type=prediction_type)
+    np.testing.assert_allclose(out, x0, atol=2e-3 if prediction_type == "epsilon" else 1e-4)
+    # the training target is the oracle's output at a noised x0
+    t = jnp.asarray([999, 500, 3])
+    noise = jnp.asarray(_rand(10, (3, 8, 2)))
+    xt = ddpm.add_noise(s, x0[:3], noise, t)
+    target = ddpm.training_target(s, x0[:3], noise, t, prediction_type)
+    back_x0, back_eps = ddpm.x0_and_eps(s, target, t, xt, prediction_type)
+    np.testing.assert_allclose(back_eps, noise, atol=2e-3)
+    np.testing.assert_allclose(back_x0, x0[:3], atol=2e-2)
+
+
+def _traced_oracle(s, x0, x, t, prediction_type):
+    ab = s.alphas_cumprod[t]
+    eps = (x - jnp.sqrt(ab) * x0) / jnp.sqrt(1 - ab)
+    return {"epsilon": eps, "sample": x0,
+            "v_prediction": jnp.sqrt(ab) * eps - jnp.sqrt(1 - ab) * x0}[prediction_type]
+
+
+def test_velocity_matches_numpy():
+    s = ddpm.make_schedule(1000, "linear")
+    x0, noise = _rand(1, (4, 3)), _rand(2, (4, 3))
+    t = np.array([0, 10, 500, 999])
+    ab = np.asarray(s.alphas_cumprod, np.float64)[t][:, None]
+    want = np.sqrt(ab) * noise - np.sqrt(1 - ab) * x0  # diffusers' get_velocity
+    got = ddpm.training_target(s, jnp.asarray(x0), jnp.asarray(noise), jnp.asarray(t), "v_prediction")
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    with pytest.raises(ValueError, match="prediction_type"):
+        ddpm.training_target(s, jnp.asarray(x0), jnp.asarray(noise), jnp.asarray(t), "x0")

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import flax.linen as nn
 
 from vanderer_jax.nets.layers import jit_fast_compile
 
@@ -162,3 +163,13 @@ def test_rnd_error_and_loss():
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(g))
     assert float(after) < float(before)
     np.testing.assert_allclose(masked, err[0, 0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("k,s", [(3, 1), (3, 2), (5, 1), (5, 2)])
+def test_depthwise_conv_equals_grouped_lax_conv(k, s):
+    from vanderer_jax.nets.efficientnet import DepthwiseConv
+    x = jax.random.normal(jax.random.key(0), (2, 17, 16, 8))
+    m = DepthwiseConv(k, s)
+    p = m.init(jax.random.key(1), x)
+    ref = nn.Conv(8, (k, k), strides=(s, s), padding=k // 2, feature_group_count=8, use_bias=False)
+    np.testing.assert_allclose(m.apply(p, x), ref.apply(p, x), atol=1e-5)

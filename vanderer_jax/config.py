@@ -152,6 +152,11 @@ class WorldModelConfig:
     max_offset: int = 8  # time offsets 1..max_offset (policy calls) seen in training
     num_train_timesteps: int = 1000
     beta_schedule: str = "linear"
+    # What the CDiT predicts. NWM predicts epsilon; with few DDIM steps from abar_999 ~ 4e-5 the
+    # x0 = (x - sqrt(1 - abar) eps) / sqrt(abar) of the first step multiplies the net's error by
+    # ~160, and a CPU-trained eps model's rollouts blew up (latent MSE 12 vs 0.26 for copying the
+    # last frame). v-prediction is as accurate at low noise and regresses x0 at high noise.
+    prediction_type: str = "v_prediction"
     sample_steps: int = 5  # respaced deterministic (DDIM, eta=0) steps at rollout time
     # normalisation of the action fed to the embedding: metres / action_scale, yaw in radians
     action_scale: float = 5.0
@@ -164,6 +169,9 @@ class WorldModelConfig:
                f"WorldModelConfig.width={self.width} must be divisible by heads={self.heads}")
         _check(self.sample_steps <= self.num_train_timesteps,
                "WorldModelConfig.sample_steps must be <= num_train_timesteps")
+        _check(self.prediction_type in ("epsilon", "sample", "v_prediction"),
+               "WorldModelConfig.prediction_type must be 'epsilon', 'sample' or 'v_prediction', "
+               f"got {self.prediction_type!r}")
 
 
 @dataclass(frozen=True)

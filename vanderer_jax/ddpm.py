@@ -20,6 +20,9 @@ import numpy as np
 
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 TIMESTEP_SPACINGS = ("trailing", "leading")
+# What a network predicts (diffusers' `prediction_type`): the noise, the clean sample, or
+# v = sqrt(ab) eps - sqrt(1 - ab) x0 (Salimans & Ho 2022).
+PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 
 
 class Schedule(NamedTuple):
@@ -183,6 +186,40 @@ def sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Arra
     return x0
 
 
+def _check_prediction_type(prediction_type: str) -> None:
+    if prediction_type not in PREDICTION_TYPES:
+        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+
+
+def training_target(schedule: Schedule, x0: jax.Array, noise: jax.Array, timesteps,
+                    prediction_type: str = "epsilon") -> jax.Array:
+    """What the network regresses on for `prediction_type` (diffusers' `get_velocity` for v)."""
+    _check_prediction_type(prediction_type)
+    if prediction_type == "epsilon":
+        return noise
+    if prediction_type == "sample":
+        return x0
+    return (_per_sample(schedule.sqrt_alphas_cumprod, timesteps, x0) * noise
+            - _per_sample(schedule.sqrt_one_minus_alphas_cumprod, timesteps, x0) * x0)
+
+
+def x0_and_eps(schedule: Schedule, model_output: jax.Array, timestep, sample: jax.Array,
+               prediction_type: str = "epsilon") -> tuple[jax.Array, jax.Array]:
+    """(x0, eps) implied by a model output at x_t = sample (no clipping).
+
+    epsilon: x0 = (x_t - s1 eps) / s0; sample: eps = (x_t - s0 x0) / s1; v: x0 = s0 x_t - s1 v,
+    eps = s1 x_t + s0 v, with s0 = sqrt(ab_t), s1 = sqrt(1 - ab_t). Only "epsilon" divides by s0,
+    which amplifies the net's error by 1 / s0 (~160x at t = 999 of the linear schedule)."""
+    _check_prediction_type(prediction_type)
+    s0 = _per_sample(schedule.sqrt_alphas_cumprod, timestep, sample)
+    s1 = _per_sample(schedule.sqrt_one_minus_alphas_cumprod, timestep, sample)
+    if prediction_type == "epsilon":
+        return (sample - s1 * model_output) / s0, model_output
+    if prediction_type == "sample":
+        return model_output, (sample - s0 * model_output) / s1
+    return s0 * sample - s1 * model_output, s1 * sample + s0 * model_output
+
+
 def ddim_timesteps(num_train_timesteps: int, num_steps: int, spacing: str = "trailing") -> np.ndarray:
     """Evenly spaced timesteps of a respaced chain, descending (a static numpy int32 array).
 
@@ -203,18 +240,22 @@ def ddim_timesteps(num_train_timesteps: int, num_steps: int, spacing: str = "tra
 
 
 def ddim_sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Array], x_T: jax.Array,
-                num_steps: int, clip_sample: bool = False, spacing: str = "trailing") -> jax.Array:
+                num_steps: int, clip_sample: bool = False, spacing: str = "trailing",
+                prediction_type: str = "epsilon") -> jax.Array:
     """Deterministic DDIM (eta = 0) over `ddim_timesteps(...)` as one `lax.scan`; the last step
-    goes to alpha_bar_prev = 1, i.e. returns the x0 prediction. With clipping, the model's eps is
-    still used for the direction term (diffusers' `use_clipped_model_output=False`)."""
+    goes to alpha_bar_prev = 1, i.e. returns the x0 prediction. `eps_fn(x, t)` returns the model
+    output of `prediction_type` (despite its name). With clipping, the model's eps is still used
+    for the direction term (diffusers' `use_clipped_model_output=False`)."""
+    _check_prediction_type(prediction_type)
     ts = ddim_timesteps(schedule.num_train_timesteps, num_steps, spacing)
     ab = schedule.alphas_cumprod
     ab_prev = jnp.concatenate([ab[ts[1:]], jnp.ones((1,), ab.dtype)])
 
     def body(x, inp):
         t, a_prev = inp
-        eps = eps_fn(x, t)
-        x0 = predict_x0(schedule, eps, t, x, clip_sample)
+        x0, eps = x0_and_eps(schedule, eps_fn(x, t), t, x, prediction_type)
+        if clip_sample:
+            x0 = jnp.clip(x0, -1.0, 1.0)
         return jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps, None
 
     x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), ab_prev))

@@ -8,8 +8,9 @@
 
 Actions enter in metres / radians, robot frame of the pose they start from (x forward, y left);
 the net sees (dx / action_scale, dy / action_scale, dyaw). `offset` is the time offset of the
-target in policy calls (1..max_offset). Training: epsilon prediction with the `cfg.beta_schedule`
-("linear") schedule of `cfg.num_train_timesteps` steps. Sampling: `ddpm.ddim_sample`,
+target in policy calls (1..max_offset). Training: `cfg.prediction_type` (v-prediction by default;
+NWM's epsilon is selectable) with the `cfg.beta_schedule` ("linear") schedule of
+`cfg.num_train_timesteps` steps. Sampling: `ddpm.ddim_sample`,
 deterministic, respaced to `cfg.sample_steps`, no clipping (latents are not bounded). The context's
 cross-attention keys/values are computed once per world-model call (per frame, see
 `nets/cdit.py`) and reused by every denoising step.
@@ -74,7 +75,7 @@ def init_world_model(key, cfg: WorldModelConfig, latent_shape):
 
 
 def wm_loss(params, cfg: WorldModelConfig, context, action, offset, target, key):
-    """Epsilon-prediction DDPM loss of a batch.
+    """DDPM loss of a batch (MSE to the `cfg.prediction_type` target: eps, x0 or v).
 
     context (B, F, h, w, c), action (B, 3) (dx, dy metres, dyaw radians), offset (B,) int,
     target (B, h, w, c) -> (loss, {"loss": loss}).
@@ -93,7 +94,8 @@ def wm_loss(params, cfg: WorldModelConfig, context, action, offset, target, key)
     x_t = ddpm.add_noise(sched, jnp.asarray(target, jnp.float32), noise, t)
     pred = _model(cfg, latent_shape).apply(params, x_t, t, jnp.asarray(context, jnp.float32),
                                            _norm_action(cfg, action), jnp.asarray(offset, jnp.float32))
-    loss = jnp.mean((pred - noise) ** 2)
+    want = ddpm.training_target(sched, jnp.asarray(target, jnp.float32), noise, t, cfg.prediction_type)
+    loss = jnp.mean((pred - want) ** 2)
     return loss, {"loss": loss}
 
 
@@ -105,7 +107,8 @@ def _sample_from_kv(params, cfg, model, kv, action_norm, offset, key, latent_sha
         return model.apply(params, x, t, kv, action_norm, off, method=CDiT.denoise)
 
     x_T = jax.random.normal(key, latent_shape, jnp.float32)
-    return ddpm.ddim_sample(sched, eps_fn, x_T, cfg.sample_steps, clip_sample=False)
+    return ddpm.ddim_sample(sched, eps_fn, x_T, cfg.sample_steps, clip_sample=False,
+                            prediction_type=cfg.prediction_type)
 
 
 def predict(params, cfg: WorldModelConfig, context_latents, action, offset, key):

@@ -7,6 +7,12 @@ Width and depth multipliers scale channels (rounded to multiples of 8, as Effici
 `round_filters`) and repeats (ceil). Activations: SiLU (swish). GroupNorm groups = channels // 16
 (NoMaD's `replace_bn_with_gn`), reduced to a divisor of the channels when needed. No
 drop-connect (the baseline trains without it).
+
+The depthwise convolutions are written as k*k shifted, per-channel-scaled slices of the padded
+input (`DepthwiseConv`) rather than `lax.conv` with `feature_group_count`: XLA's grouped-conv
+backward pass on GPU is as slow as a dense conv (jax-ml/jax#13800), and training NoMaD ran at
+~3.5 s per step on an H100 with it. The shifted form is elementwise, fuses, and has the same
+parameters as `nn.Conv(..., feature_group_count=C)` (kernel (k, k, 1, C)).
 """
 
 from __future__ import annotations
@@ -42,6 +48,27 @@ def round_repeats(r: int, depth_mult: float) -> int:
     return int(math.ceil(depth_mult * r))
 
 
+class DepthwiseConv(nn.Module):
+    """Depthwise k x k convolution, symmetric padding k // 2, no bias: (B, H, W, C) -> (B, H', W', C)."""
+
+    kernel: int
+    stride: int = 1
+
+    @nn.compact
+    def __call__(self, x):
+        k, s, c = self.kernel, self.stride, x.shape[-1]
+        w = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, c), jnp.float32)
+        p = k // 2
+        xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+        ho = (x.shape[-3] + 2 * p - k) // s + 1
+        wo = (x.shape[-2] + 2 * p - k) // s + 1
+        out = jnp.zeros(x.shape[:-3] + (ho, wo, c), x.dtype)
+        for i in range(k):  # k*k static slices: unrolled at trace time, fused by XLA
+            for j in range(k):
+                out = out + xp[:, i:i + s * (ho - 1) + 1:s, j:j + s * (wo - 1) + 1:s, :] * w[i, j, 0]
+        return out
+
+
 def _gn(c: int, name: str):
     return nn.GroupNorm(num_groups=safe_groups(c, max(1, c // 16)), epsilon=1e-5,
                         reduction_axes=(-3, -2, -1), use_fast_variance=False, name=name)
@@ -62,8 +89,7 @@ class MBConv(nn.Module):
             x = nn.silu(_gn(mid, "expand_norm")(nn.Conv(mid, (1, 1), use_bias=False, name="expand_conv")(x)))
         k, s = self.kernel, self.stride
         # symmetric padding k // 2 (torchvision's EfficientNet)
-        x = nn.Conv(mid, (k, k), strides=(s, s), padding=k // 2, feature_group_count=mid, use_bias=False,
-                    name="dw_conv")(x)
+        x = DepthwiseConv(k, s, name="dw_conv")(x)
         x = nn.silu(_gn(mid, "dw_norm")(x))
         # squeeze-excitation, ratio 0.25 of the block input channels
         se = max(1, int(self.in_ch * 0.25))
