@@ -124,6 +124,63 @@ def test_route_polyline_continuous_and_drivable(town):
         towns.route_polyline(town, [0, 0])
 
 
+def test_every_way_through_every_junction_is_clear(town):
+    """Each turn `route_polyline` can take through each junction (every lane choice, no U-turns)
+    leaves the car's footprint clear of every collidable box, corner curbs included."""
+    for v in range(len(town.nodes)):
+        into = sorted({int(a) for a, b in town.lane_edge if b == v})
+        for a in into:
+            for b in town.successors(v):
+                if b == a:
+                    continue
+                for lane in (0, -1):
+                    pl = towns.route_polyline(town, [a, v, b], lane=lane)
+                    tg = np.gradient(pl, axis=0)
+                    near = np.linalg.norm(pl - town.nodes[v], axis=1) < town.node_radius[v] + 10
+                    for (x, y), (dx, dy) in zip(pl[near], tg[near]):
+                        assert not towns.car_collides(town, x, y, math.atan2(dy, dx), margin=0.0), \
+                            (town.name, a, v, b, lane, x, y)
+
+
+def test_curbs_close_every_junction_corner(town):
+    """Issue #3: around every junction the curbs leave openings only where the roads enter. In a
+    window round the junction, the free space a car fits through (collidable footprints grown by
+    0.8 m, under half the car's width) reached from the junction's centre holds no point of a block
+    interior (farther than the asphalt + two sidewalk widths + 1 m from every road's centre line:
+    a corner curb may stand back from a tight turn by up to one sidewalk width)."""
+    cv2 = pytest.importorskip("cv2")
+    res, grow = 0.2, 0.8
+    col = town.collision_boxes
+    quads = towns.box_corners_2d(col)
+    kern = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(grow / res) + 1,) * 2)
+    leaks = []
+    for v in range(len(town.nodes)):
+        half = float(town.node_radius[v]) + town.sidewalk + 14.0
+        o = town.nodes[v].astype(np.float64) - half
+        n = int(round(2 * half / res))
+
+        def px(pts):
+            return np.round((np.asarray(pts, np.float64) - o) / res * 16).astype(np.int32)
+
+        wall = np.zeros((n, n), np.uint8)
+        near = np.abs(col[:, :2] - town.nodes[v]).max(1) < half + np.hypot(col[:, 3], col[:, 4])
+        for q in quads[near]:
+            cv2.fillConvexPoly(wall, px(q), 1, lineType=cv2.LINE_8, shift=4)
+        free = (cv2.dilate(wall, kern) == 0).astype(np.uint8)
+        road = np.zeros((n, n), np.uint8)
+        for k, pl in enumerate(town.edge_polylines):
+            w = 2 * (town.edge_halfwidth[k] + 2 * town.sidewalk + 1.0) / res
+            cv2.polylines(road, [px(pl)], False, 1, thickness=int(round(w)), lineType=cv2.LINE_8, shift=4)
+        seed = tuple(int(c) for c in np.round((town.nodes[v] - o) / res))
+        assert free[seed[1], seed[0]], (town.name, v)
+        _, lab = cv2.connectedComponents(free, connectivity=8)
+        reached = lab == lab[seed[1], seed[0]]
+        bad = reached & (road == 0)
+        if bad.any():
+            leaks.append((v, int(bad.sum())))
+    assert not leaks, f"{town.name}: junctions (node, leaked cells) whose curbs do not close: {leaks}"
+
+
 def test_draw_map(town):
     t = town
     path = towns.route_polyline(t, [int(t.edges[0, 0]), int(t.edges[0, 1])])

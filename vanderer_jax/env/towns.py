@@ -32,12 +32,14 @@ import numpy as np
 
 TOWN_NAMES = ("town01", "town02", "town03", "town04", "town05")
 
-MAX_TOWN_BOXES = 600  # hard cap per town (mjcf pads every town to this many static boxes)
-MAX_COLLIDERS = 1024  # hard cap of collision proxies per town (see Town.collision_boxes)
+MAX_TOWN_BOXES = 800  # hard cap per town (mjcf pads every town to this many static boxes)
+MAX_COLLIDERS = 1280  # hard cap of collision proxies per town (see Town.collision_boxes)
 COLLIDER_CHUNK = 16.0  # long slabs are split into proxies at most this long (MJX broadphase)
 COLLIDER_Z = (-1.0, 3.0)  # proxies span this height: taller than the car, so contacts are lateral
 GROUND_RES = 0.25  # metres per ground-raster pixel
 CURB_HEIGHT = 0.15
+CORNER_ROUND = 0.5  # weight factor of the corner curbs' fillets: 1 = circular, 0 = a straight chord
+CORNER_CLEARANCE = 0.45  # corner curbs keep a car turning through the junction this far away (m)
 CAR_LENGTH, CAR_WIDTH = 4.2, 1.8
 
 # box kinds (Town.box_kind): what a box is, for maps and debugging
@@ -599,6 +601,17 @@ def build_town(spec: TownSpec) -> Town:
                 yaw = math.atan2(d[1], d[0])
                 add(_box(mid[0], mid[1], CURB_HEIGHT / 2, L / 2 + 0.1, sw / 2, CURB_HEIGHT / 2, yaw),
                     sw_rgb, PATTERN_PLAIN, True, KIND_SIDEWALK)
+    # corner curbs: close the curb ring of every junction between angularly consecutive roads, so
+    # the only openings are where the roads enter (issue #3)
+    footprints = [_junction_footprints(v, lane_pl, lane_edge, lane_road, lane_idx, CORNER_CLEARANCE)
+                  for v in range(J)]
+    corner_boxes = [_box(c[0], c[1], CURB_HEIGHT / 2, hx, sw / 2, CURB_HEIGHT / 2, yaw)
+                    for c, hx, yaw in _corner_curbs(spec, nodes, trimmed, halfw, footprints)]
+    for b in corner_boxes:
+        add(b, sw_rgb, PATTERN_PLAIN, True, KIND_SIDEWALK)
+    corner_quads = box_corners_2d(np.asarray(corner_boxes, np.float64).reshape(-1, 7))
+    for q in corner_quads:
+        occ.fill_quad(q)
 
     # landmarks at junction corners (and the one tower)
     corners = []  # (node, position, bisector angle, room)
@@ -632,9 +645,11 @@ def build_town(spec: TownSpec) -> Town:
             return nodes[v] + (base + half * stretch * 1.42) * u
 
         if not tower_done and v == spec.tower_node:
-            if _place_tower(rng, occ, at(5.0), bis, add):
-                tower_done = True
-                used_nodes.add(v)
+            for extra in (0.0, 2.0, 4.0):  # a little farther back if the corner curb is in the way
+                if _place_tower(rng, occ, at(5.0 + extra), bis, add):
+                    tower_done = True
+                    used_nodes.add(v)
+                    break
             continue
         if v in used_nodes or rng.uniform() > st.landmark:
             continue
@@ -704,7 +719,7 @@ def build_town(spec: TownSpec) -> Town:
     if len(coll) > MAX_COLLIDERS:
         raise AssertionError(f"{spec.name}: {len(coll)} collision proxies > {MAX_COLLIDERS}")
     ground = _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_edge, lane_idx,
-                          lane_road)
+                          lane_road, corner_quads)
     edges = np.array([(r.a, r.b) for r in spec.roads], np.int32)
     return Town(
         name=spec.name, extent=float(spec.extent), boxes=boxes_a,
@@ -723,6 +738,174 @@ def build_town(spec: TownSpec) -> Town:
         lane_width=float(lw), sidewalk=float(sw),
         ground=ground, ground_res=GROUND_RES, ground_origin=(0.0, 0.0),
     )
+
+
+def _road_ends(spec, nodes, trimmed, halfw, v):
+    """The roads ending at junction v, counter-clockwise: (angle, trimmed end point, outward unit
+    tangent, curb centre-line offset) each; the angle is that of the end point seen from the node."""
+    ends = []
+    for k, r in enumerate(spec.roads):
+        for at_a, node in ((True, r.a), (False, r.b)):
+            if node != v:
+                continue
+            tc = trimmed[k] if at_a else trimmed[k][::-1]
+            p = tc[0]
+            u = tc[min(2, len(tc) - 1)] - tc[0]
+            u = u / max(np.linalg.norm(u), 1e-9)
+            d = p - nodes[v]
+            ends.append((math.atan2(d[1], d[0]), p, u, halfw[k] + spec.sidewalk / 2))
+    ends.sort(key=lambda e: e[0])
+    return ends
+
+
+def _corner_curb_ends(spec, nodes, trimmed, halfw, v):
+    """The corners of junction v: for each pair of angularly consecutive roads (counter-clockwise
+    e0 then e1), (A, h0, B, h1): A the end of e0's left curb centre line (looking away from the
+    node), heading h0 into the junction; B the end of e1's right curb centre line, heading h1 away.
+    A degree-1 node (a dead end) has one corner, from its road's left curb round to its right one."""
+    ends = _road_ends(spec, nodes, trimmed, halfw, v)
+    out = []
+    for i in range(len(ends)):
+        _, p0, u0, o0 = ends[i]
+        _, p1, u1, o1 = ends[(i + 1) % len(ends)]
+        a = p0 + o0 * np.array([-u0[1], u0[0]])  # left of e0
+        b = p1 + o1 * np.array([u1[1], -u1[0]])  # right of e1
+        out.append((a, -u0, b, u1))
+    return out
+
+
+def _junction_footprints(v, lane_pl, lane_edge, lane_road, lane_idx, margin):
+    """(n, 4, 2) car footprints (grown by `margin`) along every way through junction v that
+    `route_polyline` can take (each lane choice, no U-turns), with the lanes' last/first metres."""
+    into, out = {}, {}
+    for i, (a, b) in enumerate(lane_edge):
+        if b == v:
+            into.setdefault(int(lane_road[i]), []).append(i)
+        if a == v:
+            out.setdefault(int(lane_road[i]), []).append(i)
+    poses = []
+    for ki, li in into.items():
+        li = sorted(li, key=lambda i: lane_idx[i])
+        for ko, lo in out.items():
+            if ko == ki:
+                continue
+            lo = sorted(lo, key=lambda i: lane_idx[i])
+            picks = {(li[min(j, len(li) - 1)], lo[min(j, len(lo) - 1)]) for j in range(max(len(li), len(lo)))}
+            picks.add((li[-1], lo[-1]))
+            for i_in, i_out in sorted(picks):
+                p0 = lane_pl[i_in].astype(np.float64)
+                p1 = lane_pl[i_out].astype(np.float64)
+                t0, t1 = p0[-1] - p0[-2], p1[1] - p1[0]
+                arc = _hermite(p0[-1], t0 / np.linalg.norm(t0), p1[0], t1 / np.linalg.norm(t1), 0.5)
+                path = np.concatenate([p0[-6:-1], arc, p1[1:6]], 0)
+                tg = np.gradient(path, axis=0)
+                yaw = np.arctan2(tg[:, 1], tg[:, 0])
+                poses.append(np.stack([path[:, 0], path[:, 1], yaw], 1))
+    if not poses:
+        return np.zeros((0, 4, 2))
+    q = np.concatenate(poses, 0)
+    n = len(q)
+    cars = np.stack([q[:, 0], q[:, 1], np.zeros(n), np.full(n, CAR_LENGTH / 2 + margin),
+                     np.full(n, CAR_WIDTH / 2 + margin), np.zeros(n), q[:, 2]], 1)
+    return box_corners_2d(cars)
+
+
+def _corner_curbs(spec, nodes, trimmed, halfw, footprints):
+    """Straight curb pieces (centre, half length, yaw) closing every junction corner.
+
+    Along a corner's curb centre line from A (heading h0) to B (heading h1): a convex corner
+    (turning right, between two roads) is rounded by a fillet (a rational quadratic Bezier tangent
+    to both curb lines, weight CORNER_ROUND * cos(turn/2); 1 would be a circular arc when
+    symmetric), cut into chords of <= 45 degrees; where a car turning through the junction
+    (`footprints[v]`, (n, 4, 2)) would touch it, flatter shapes are tried in turn: flatter fillets,
+    the chord A-B, the chord pushed back into the block. A reflex corner (turning left: the outside
+    of a bend, a T's straight side) is mitred (two straight pieces meeting where the curb lines
+    cross, the outer corner filled), so it comes no nearer the traffic than the roads' own curb
+    lines; a nearly straight corner is one piece. A dead end (a reflex corner with no usable
+    mitre) gets a polygon round the node. Pieces overlap at their joints (no notches)."""
+    sw = spec.sidewalk
+    out = []
+
+    def cross(a, b):
+        return a[0] * b[1] - a[1] * b[0]
+
+    def piece(p, q, e0=0.1, e1=0.1):
+        d = q - p
+        L = float(np.linalg.norm(d))
+        if L < 1e-6:
+            return []
+        t = d / L
+        p, q = p - t * e0, q + t * e1
+        return [((p + q) / 2, (L + e0 + e1) / 2, math.atan2(t[1], t[0]))]
+
+    def chain(pts, h0, h1):
+        """Pieces along the polyline pts, each extended over its joints' outer notches."""
+        dirs = [h0] + [(q - p) / max(np.linalg.norm(q - p), 1e-9) for p, q in zip(pts[:-1], pts[1:])] + [h1]
+        res = []
+        for j in range(len(pts) - 1):
+            e = []
+            for da, db in ((dirs[j], dirs[j + 1]), (dirs[j + 1], dirs[j + 2])):
+                ang = min(abs(math.atan2(cross(da, db), float(da @ db))), math.radians(120))
+                e.append(sw / 2 * math.tan(ang / 2) + 0.05)
+            res += piece(pts[j], pts[j + 1], e[0], e[1])
+        return res
+
+    def clear(pieces, fp):
+        if len(fp) == 0:
+            return True
+        for c, hx, yaw in pieces:
+            q = box_corners_2d(np.array([[c[0], c[1], 0, hx, sw / 2, 0, yaw]]))[0]
+            if _obb_overlap(q, fp).any():
+                return False
+        return True
+
+    for v in range(len(nodes)):
+        fp = footprints[v]
+        if len(fp):  # only footprints near this junction matter
+            fp = fp[np.linalg.norm(fp.mean(1) - nodes[v], axis=1) < 60.0]
+        for a, h0, b, h1 in _corner_curb_ends(spec, nodes, trimmed, halfw, v):
+            turn = math.atan2(cross(h0, h1), float(h0 @ h1))  # > 0: left (reflex corner)
+            # intersection X = a + s h0 = b - t h1 of the two curb lines
+            m = np.array([[h0[0], h1[0]], [h0[1], h1[1]]])
+            st = np.linalg.solve(m, b - a) if abs(float(np.linalg.det(m))) > 1e-6 else None
+            reach = 3.0 * float(np.linalg.norm(b - a)) + 3.0 * sw
+            ok = st is not None and 0.05 < st[0] < reach and 0.05 < st[1] < reach
+            chord = (b - a) / max(float(np.linalg.norm(b - a)), 1e-9)
+            if turn < 0 or abs(turn) < math.radians(8):  # convex or nearly straight
+                cands = []
+                if ok and abs(turn) >= math.radians(8):
+                    x = a + st[0] * h0
+                    n = max(1, int(math.ceil(abs(turn) / math.radians(45) - 1e-6)))
+                    for f in (CORNER_ROUND, CORNER_ROUND / 2):
+                        w = f * math.cos(abs(turn) / 2)
+                        tt = np.linspace(0.0, 1.0, 65)[:, None]
+                        c0, c1, c2 = (1 - tt) ** 2, 2 * w * tt * (1 - tt), tt ** 2
+                        curve = (c0 * a + c1 * x + c2 * b) / (c0 + c1 + c2)
+                        cl = _cumlen(curve)
+                        idx = [int(np.argmin(np.abs(cl - cl[-1] * j / n))) for j in range(n + 1)]
+                        cands.append(chain([curve[i] for i in idx], h0, h1))
+                back = np.array([chord[1], -chord[0]])  # right of A->B: away from the junction
+                for shift in (0.0, sw / 4, sw / 2, 3 * sw / 4, sw):
+                    cands.append(chain([a + shift * back, b + shift * back], h0, h1) if shift else
+                                 chain([a, b], h0, h1))
+                for c in cands:
+                    if clear(c, fp):
+                        break
+                out += c
+            elif ok:  # reflex: mitre at X, outer corner filled
+                x = a + st[0] * h0
+                e = sw / 2 * math.tan(min(turn, math.radians(120)) / 2)
+                out += piece(a, x, 0.1, e) + piece(x, b, e, 0.1)
+            else:  # reflex without a usable mitre (a dead end): a polygon round the node
+                c = nodes[v]
+                r = float(np.linalg.norm(a - c))
+                ang0 = math.atan2(*(a - c)[::-1])
+                sweep = (math.atan2(*(b - c)[::-1]) - ang0) % (2 * math.pi)
+                n = max(2, int(math.ceil(sweep / math.radians(30))))
+                pts = [c + r * np.array([math.cos(ang0 + sweep * j / n), math.sin(ang0 + sweep * j / n)])
+                       for j in range(n + 1)]
+                out += chain(pts, h0, h1)
+    return out
 
 
 def _collision_proxies(boxes, collide, kind):
@@ -829,7 +1012,8 @@ def _place_tower(rng, occ: _Occupancy, p, bis, add) -> bool:
     return True
 
 
-def _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_edge, lane_idx, lane_road):
+def _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_edge, lane_idx, lane_road,
+                 corner_quads=()):
     res = GROUND_RES
     n = int(math.ceil(spec.extent / res))
     # grass with a little low-frequency variation
@@ -856,6 +1040,8 @@ def _draw_ground(spec, rng, center, trimmed, halfw, rad, nodes, lane_pl, lane_ed
     for v in range(len(nodes)):
         cv2.circle(img, tuple(int(x) for x in px(nodes[v])), int(round(0.8 * rad[v] / res * 4)), C_ASPHALT, -1,
                    lineType=cv2.LINE_AA, shift=2)
+    for q in corner_quads:  # the corner curbs (boxes) lie partly over the junction's asphalt disc
+        cv2.fillConvexPoly(img, px(q), C_SIDEWALK, lineType=cv2.LINE_AA, shift=2)
 
     def dashed(pl, color, hw, dash=3.0, gap=5.0):
         c = _cumlen(pl)
