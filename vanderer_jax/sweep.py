@@ -8,6 +8,21 @@ All seeds of one (method, town) run together as ONE jitted, vmapped episode
 (`jit(vmap(run_episode))` over start-pose keys, as purejaxrl sweeps seeds). The start pose of
 seed s is drawn from `key(s)`, the same for every method, so methods are compared from the same
 starts.
+
+Scale-out (`run_sweep(..., devices=...)`, `vanderer_jax.distributed`): the batch of environments
+is sharded over a one-axis device mesh (``"batch"``). Keys (and town indices) are padded to a
+multiple of the device count by repeating the last entry and placed with
+``NamedSharding(mesh, P("batch"))``, parameters are replicated, the jitted vmapped episode runs
+data-parallel, and the results are gathered back with the padding dropped. `devices=None` uses
+every device of the job (`jax.devices()`: all hosts' devices after the opt-in
+`distributed.maybe_initialize()`, env var ``VANDERER_DISTRIBUTED=1``).
+
+With `group_towns=True` the runs of one (method, cost) in several towns are ONE batch as well:
+the env is built over all the group's towns (`VandererEnv([towns])`, town arrays stacked and
+padded, the town index an argument of reset), each environment carrying its town index; per-town
+weights (the per-town policy fine-tunes) are stacked and each environment picks its town's. Towns
+whose configs differ in anything but `env.town` stay separate groups. Off by default: results
+agree with per-town groups to float tolerance, not bit for bit (different batch shapes).
 """
 
 from __future__ import annotations
@@ -22,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vanderer_jax import explore, pretrained
+from vanderer_jax import distributed, explore, pretrained
 from vanderer_jax.atomic import atomic_write_json
 from vanderer_jax.config import Preset
 
@@ -57,8 +72,14 @@ def _episode_fn(cfg: Preset, env, num_calls: int):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
-def run_group(params, cfg: Preset, env, seeds: list[int], num_calls: int):
-    """Run several seeds of one (method, town) as one vmapped episode; host-side results."""
+def run_group(params, cfg: Preset, env, seeds: list[int], num_calls: int, mesh=None):
+    """Run several seeds of one (method, town) as one vmapped episode; host-side results.
+
+    With `mesh` (a `distributed.make_mesh(...)`, or an int / device list for one), the batch is
+    sharded over the mesh's devices (see `run_batch`); without, one unsharded jit as before."""
+    if mesh is not None:
+        out = run_batch(params, cfg, env, seeds, num_calls, mesh)
+        return out["metrics"], out["trace"], out["wall_s"]
     rk, pk = zip(*(seed_keys(s) for s in seeds))
     fn = _episode_fn(cfg, env, num_calls)
     t0 = time.perf_counter()
@@ -70,6 +91,72 @@ def run_group(params, cfg: Preset, env, seeds: list[int], num_calls: int):
     return metrics, trace, wall
 
 
+class _TownEnv:
+    """The env with reset pinned to one (traced) town index; everything else delegated."""
+
+    def __init__(self, env, town):
+        self._env, self._town = env, town
+
+    def reset(self, rng):
+        return self._env.reset(rng, town_index=self._town)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def _sharded_episode_fn(cfg: Preset, env, num_calls: int, mesh, multi_town: bool,
+                        stacked_params: bool):
+    rep, bat = distributed.replicated(mesh), distributed.batch_sharding(mesh)
+
+    def one(params, reset_data, key_data, town):
+        if stacked_params:  # per-town weights, stacked over the env's towns
+            params = jax.tree.map(lambda x: x[town], params)
+        e = _TownEnv(env, town) if multi_town else env
+        state, _, trace = explore.run_episode(params, cfg, e, jax.random.wrap_key_data(key_data),
+                                              num_calls, reset_key=jax.random.wrap_key_data(reset_data))
+        return state.metrics, trace
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)), in_shardings=(rep, bat, bat, bat),
+                   out_shardings=bat)
+
+
+def run_batch(params, cfg: Preset, env, seeds: list[int], num_calls: int, mesh=None,
+              town_index: list[int] | None = None, stacked_params: bool = False) -> dict:
+    """One sharded, jitted, vmapped episode over `seeds` (optionally each in its own town).
+
+    mesh: a one-axis ``"batch"`` Mesh, or what `distributed.make_mesh` takes (None = every
+    device). town_index: per-run index into `env.town_names` (a multi-town env), None = town 0.
+    stacked_params: `params` leaves carry a leading town axis (per-town weights).
+    Returns host-side `metrics`, `trace` (padding dropped), `wall_s` (compile + run), `compile_s`,
+    `run_s`, `devices` (mesh size), `padded` (batch size after padding), `sharded_over` (devices
+    the outputs really spanned).
+    """
+    mesh = distributed.make_mesh(mesh)
+    n = len(seeds)
+    size = distributed.padded_size(n, mesh)
+    rk, pk = zip(*(seed_keys(s) for s in seeds))
+    rk = distributed.pad_batch(np.asarray(jax.random.key_data(jnp.stack(rk))), size)
+    pk = distributed.pad_batch(np.asarray(jax.random.key_data(jnp.stack(pk))), size)
+    multi_town = town_index is not None
+    towns = distributed.pad_batch(np.asarray(town_index if multi_town else [0] * n, np.int32), size)
+    bat, rep = distributed.batch_sharding(mesh), distributed.replicated(mesh)
+    fn = _sharded_episode_fn(cfg, env, num_calls, mesh, multi_town, stacked_params)
+    t0 = time.perf_counter()
+    args = (distributed.put_tree(params, rep), distributed.put_global(rk, bat),
+            distributed.put_global(pk, bat), distributed.put_global(towns, bat))
+    compiled = fn.lower(*args).compile()
+    t1 = time.perf_counter()
+    metrics, trace = compiled(*args)
+    jax.block_until_ready((metrics, trace))
+    t2 = time.perf_counter()
+    spans = len(jax.tree.leaves(metrics)[0].sharding.device_set)
+    metrics, trace = distributed.gather((metrics, trace))
+    metrics = {k: v[:n] for k, v in metrics.items()}
+    trace = jax.tree.map(lambda x: x[:n], trace)
+    return {"metrics": metrics, "trace": trace, "wall_s": t2 - t0, "compile_s": t1 - t0,
+            "run_s": t2 - t1, "devices": mesh.size, "padded": size, "sharded_over": spans}
+
+
 def config_dict(cfg: Preset) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -78,24 +165,49 @@ def pending(specs: Iterable[RunSpec], out_dir: str, force: bool) -> list[RunSpec
     return [s for s in specs if force or not os.path.exists(result_path(out_dir, s))]
 
 
+def _same_params(a, b) -> bool:
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    if jax.tree.structure(a) != jax.tree.structure(b) or len(la) != len(lb):
+        return False
+    return all(np.shape(x) == np.shape(y) and np.array_equal(np.asarray(x), np.asarray(y))
+               for x, y in zip(la, lb))
+
+
+def _group_specs(todo: list[RunSpec], group_towns: bool) -> dict[tuple, list[RunSpec]]:
+    groups: dict[tuple, list[RunSpec]] = {}
+    for s in todo:
+        key = (s.method, s.cost) if group_towns else (s.method, s.cost, s.town)
+        groups.setdefault(key, []).append(s)
+    return groups
+
+
 def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: int,
               force: bool = False, weights_dir: str | None = None, random_init: bool = False,
-              keep_trace: bool = True, progress: bool = True, make_env=None):
-    """Run every pending spec; returns the list of result dicts that now exist for `specs`."""
+              keep_trace: bool = True, progress: bool = True, make_env=None,
+              devices=None, group_towns: bool = False, distributed_init: bool | None = None):
+    """Run every pending spec; returns the list of result dicts that now exist for `specs`.
+
+    devices: None = every device of the job, an int n = the first n, a device list, or a Mesh;
+    each group's batch is sharded over them (module docstring). group_towns: batch the towns of
+    one (method, cost) together (module docstring). distributed_init: start multi-host JAX first
+    (None = only if ``VANDERER_DISTRIBUTED=1``; see `distributed.maybe_initialize`).
+    """
     from tqdm.auto import tqdm
 
     from vanderer_jax.env import make_env as default_make_env
     from vanderer_jax.explore_cli import git_commit
     from vanderer_jax.machine import machine_name
 
+    distributed.maybe_initialize(distributed_init)
     make_env = make_env or default_make_env
+    mesh = distributed.make_mesh(devices)
+    writer = distributed.is_writer()
     todo = pending(specs, out_dir, force)
-    groups: dict[tuple, list[int]] = {}
-    for s in todo:
-        groups.setdefault((s.method, s.town, s.cost), []).append(s.seed)
-    bar = tqdm(total=len(todo), disable=not progress, desc="sweep", unit="run")
+    bar = tqdm(total=len(todo), disable=not progress or not writer, desc="sweep", unit="run")
     commit, machine = git_commit(), machine_name()
-    for (method, town, cost), seeds in groups.items():
+    done: dict[str, dict] = {}
+
+    def setup(method, cost, town):
         g = {"strategy": method}
         if cost:
             g["cost"] = cost
@@ -105,17 +217,49 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
         else:
             params, cfg, manifests = pretrained.load_params(cfg, method, town=town, weights_dir=weights_dir)
             hashes = {k: v.get("sha256", "?")[:16] for k, v in manifests.items()}
-        env = make_env(town, cfg.env)
-        bar.set_postfix_str(f"{method}{'/' + cost if cost else ''} {town} seeds={seeds}")
-        metrics, trace, wall = run_group(params, cfg, env, seeds, num_calls)
-        for i, seed in enumerate(seeds):
-            spec = RunSpec(method, town, seed, cost)
+        return cfg, params, hashes
+
+    # batches: (method, cost, [towns], [per-town cfg], [per-town params], [per-town hashes], [specs])
+    batches = []
+    for (method, cost, *_), group in _group_specs(todo, group_towns).items():
+        towns = list(dict.fromkeys(s.town for s in group))
+        sets = {t: setup(method, cost, t) for t in towns}
+        # towns whose configs differ beyond env.town cannot share one compile
+        parts: list[list[str]] = []
+        for t in towns:
+            for part in parts:
+                if sets[t][0].replace(env={"town": part[0]}) == sets[part[0]][0]:
+                    part.append(t)
+                    break
+            else:
+                parts.append([t])
+        for part in parts:
+            batches.append((method, cost, part, [s for s in group if s.town in part], sets))
+
+    for method, cost, towns, group, sets in batches:
+        cfg0 = sets[towns[0]][0]
+        multi = len(towns) > 1
+        env = make_env(tuple(towns) if multi else towns[0], cfg0.env)
+        plist = [sets[t][1] for t in towns]
+        stacked = multi and not all(_same_params(plist[0], p) for p in plist[1:])
+        params = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *plist) if stacked else plist[0]
+        seeds = [s.seed for s in group]
+        tidx = [towns.index(s.town) for s in group] if multi else None
+        bar.set_postfix_str(f"{method}{'/' + cost if cost else ''} {','.join(towns)} "
+                            f"runs={len(group)} devices={mesh.size}")
+        out = run_batch(params, cfg0, env, seeds, num_calls, mesh, town_index=tidx, stacked_params=stacked)
+        metrics, trace, wall = out["metrics"], out["trace"], out["wall_s"]
+        for i, spec in enumerate(group):
+            cfg, _, hashes = sets[spec.town]
             m = {k: float(v[i]) for k, v in metrics.items()}
             res = {
-                "run_id": spec.run_id, "method": method, "town": town, "seed": seed,
+                "run_id": spec.run_id, "method": method, "town": spec.town, "seed": spec.seed,
                 "cost": cfg.guidance.cost, "policy_calls": num_calls, "metrics": m,
-                "wall_s_group": wall, "seeds_in_group": len(seeds),
+                "wall_s_group": wall, "seeds_in_group": len(group),
                 "seconds_per_call": wall / num_calls,
+                "compile_s_group": out["compile_s"], "towns_in_group": list(towns),
+                "devices": out["devices"], "sharded_over": out["sharded_over"],
+                "batch_padded": out["padded"],
                 "config": config_dict(cfg), "weights": hashes, "git_commit": commit,
                 "machine": machine, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
             }
@@ -128,7 +272,15 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                     "guided": trace.guided[i].astype(int).tolist(),
                     "executed_novelty": None,
                 }
-            atomic_write_json(result_path(out_dir, spec), res, sort_keys=False)
+            done[spec.run_id] = res
+            if writer:  # one process writes in a multi-process job
+                atomic_write_json(result_path(out_dir, spec), res, sort_keys=False)
             bar.update(1)
     bar.close()
-    return [json.load(open(result_path(out_dir, s))) for s in specs if os.path.exists(result_path(out_dir, s))]
+    out_list = []
+    for s in specs:  # as written (JSON types); a non-writing process returns its own copies
+        if os.path.exists(result_path(out_dir, s)):
+            out_list.append(json.load(open(result_path(out_dir, s))))
+        elif s.run_id in done:
+            out_list.append(done[s.run_id])
+    return out_list
