@@ -1,13 +1,26 @@
 """Latency of one jitted guided step, compile time apart, over a sweep of settings.
 
-    python benchmarks/guidance_latency.py --preset cpu                 # the cpu preset as shipped
-    python benchmarks/guidance_latency.py --preset paper --sweep       # N, L, stride, DB sweeps
-    python benchmarks/guidance_latency.py --preset cpu --breakdown     # time each part on its own
+    python benchmarks/guidance_latency.py --preset cpu --quick            # a few points, CPU (minutes)
+    python benchmarks/guidance_latency.py --preset paper --full           # every sweep, single + batch 16 (GPU)
+    python benchmarks/guidance_latency.py --preset cpu --breakdown        # time each part on its own
+    python benchmarks/guidance_latency.py --preset cpu --compare-cache    # latent cache before/after
 
-Prints a table and writes JSON (benchmarks/results/guidance_latency_<host>_<preset>.json) with
-the device, XLA's cost-analysis FLOP count and the achieved FLOP/s. Randomly initialised nets of
-the preset's sizes: latency does not depend on the weights' values. The database is full (every
-entry valid), the worst case for matching.
+Each row: median and p90 of one call of the jitted step (as the drivers call it: the newest frame
+only, the context latents cached in the memory, the memory donated and threaded from call to call;
+`--frames window` re-encodes all T+1 context frames instead), the compile time (lower + compile,
+apart), XLA's cost-analysis FLOP count (`compiled.cost_analysis()`; XLA counts a while/scan loop
+body once, so it under-counts the K-step DDPM and the rollout scans) and the achieved FLOP/s
+against a peak figure (`--peak-flops`; defaults: H100/H200 TF32 dense, since the nets run in
+float32, and for CPUs cores x clock x FMA width).
+
+Sweeps: N (8, 16, 32, 64, 128), L (1, 2, 3), world-model sample steps (1, 2, 3, 5), rollout
+stride (1, 2, 4, H) and database size M (64, 256, 1024), each at the batch sizes of
+`--sweep-batch`. Randomly initialised nets of the preset's sizes (`pretrained.random_params`):
+latency does not depend on the weights' values, and the paper preset has no shipped weights. The
+database is full (every entry valid), the worst case for matching.
+
+Writes JSON (benchmarks/results/guidance_latency_<host>_<preset>[_<tag>].json) with the device,
+the rows and the breakdown.
 """
 
 from __future__ import annotations
@@ -29,59 +42,109 @@ from vanderer_jax import guidance, pretrained  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
 from vanderer_jax.machine import cpu_name  # noqa: E402
 
-# Dense bf16 peak of the cards we are lent (FLOP/s), for the utilisation column.
-PEAK_FLOPS = {"H100": 989e12, "H200": 989e12}
+# Dense peaks of the cards we are lent (FLOP/s). The nets run in float32; XLA on Hopper runs
+# float32 matmuls as TF32 by default, so TF32 is the default ceiling (bf16 would be 2x).
+PEAK_FLOPS = {"H100": 494.7e12, "H200": 494.7e12}
+PEAK_NOTE = {"H100": "TF32 dense (bf16 989 TFLOP/s)", "H200": "TF32 dense (bf16 989 TFLOP/s)"}
 
 
 def device_name() -> str:
     d = jax.devices()[0]
     if d.platform == "cpu":
-        cpu = cpu_name()
-        return f"cpu: {cpu} x{os.cpu_count()}"
+        return f"cpu: {cpu_name()} x{_cpu_cores()}"
     return f"{d.platform}: {d.device_kind}"
 
 
-def peak_for(name: str):
+def _cpu_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+def cpu_peak_estimate() -> tuple[float, str]:
+    """cores x clock x float32 FLOP/cycle (2 FMA units: 64 with AVX-512, 32 with AVX2, else 8)."""
+    mhz, flags = 2000.0, ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("cpu MHz") and mhz == 2000.0:
+                    mhz = float(line.split(":", 1)[1])
+                elif line.startswith("flags") and not flags:
+                    flags = line
+    except OSError:
+        pass
+    per_cycle = 64 if "avx512f" in flags else 32 if "avx2" in flags else 8
+    cores = _cpu_cores()
+    return cores * mhz * 1e6 * per_cycle, f"estimate: {cores} cores x {mhz / 1e3:.2f} GHz x {per_cycle} FLOP/cycle"
+
+
+def peak_for(name: str, override: float | None):
+    if override:
+        return override, "--peak-flops"
     for k, v in PEAK_FLOPS.items():
         if k in name:
-            return v
-    return None
+            return v, PEAK_NOTE[k]
+    if name.startswith("cpu"):
+        return cpu_peak_estimate()
+    return None, "unknown device: pass --peak-flops"
 
 
 def full_memory(params, cfg, key):
+    """A steady-state memory: full database, a filled latent cache."""
     mem = guidance.init_memory(params, cfg)
-    db = jax.random.normal(key, mem.database.shape)
-    return mem._replace(database=db, valid=jnp.ones_like(mem.valid))
+    k1, k2 = jax.random.split(key)
+    db = jax.random.normal(k1, mem.database.shape)
+    if mem.context.dtype == jnp.uint8:
+        ctx = jax.random.randint(k2, mem.context.shape, 0, 256).astype(jnp.uint8)
+    else:
+        ctx = jax.random.normal(k2, mem.context.shape)
+    return mem._replace(database=db, valid=jnp.ones_like(mem.valid), context=ctx,
+                        has_context=jnp.ones((), bool))
 
 
-def time_compiled(compiled, args, repeats):
-    out = compiled(*args)
-    jax.block_until_ready(out)  # warm-up
+def time_compiled(compiled, args, repeats, thread_memory=False):
+    """Median and p90 of `repeats` calls after one warm-up. With `thread_memory`, args[2] is a
+    (donated) memory and each call gets the memory the previous call returned, as a driver does."""
+    args = list(args)
+
+    def call():
+        out = compiled(*args)
+        if thread_memory:
+            args[2] = out[1]
+        return out
+
+    jax.block_until_ready(call())  # warm-up
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
+        jax.block_until_ready(call())
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), float(np.percentile(ts, 90))
+    return float(np.median(ts)), float(np.percentile(ts, 90)), ts
 
 
-def bench_one(params, cfg, batch: int, repeats: int):
+def step_inputs(params, cfg, batch: int, frames_mode: str = "newest"):
     key = jax.random.key(0)
     s = cfg.vae.image_size
     t1 = cfg.policy.context_frames
-    frames = jax.random.randint(key, (t1, s, s, 3), 0, 256).astype(jnp.uint8)
+    shape = (s, s, 3) if frames_mode == "newest" else (t1, s, s, 3)
+    frames = jax.random.randint(key, shape, 0, 256).astype(jnp.uint8)
     mem = full_memory(params, cfg, key)
-    fn = guidance.make_guided_step(cfg, batched=batch > 1)
     if batch > 1:
         frames = jnp.broadcast_to(frames, (batch, *frames.shape))
-        mem = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)), mem)
+        mem = jax.tree.map(lambda x: jnp.array(jnp.broadcast_to(x, (batch, *x.shape))), mem)
         keys = jax.random.split(key, batch)
     else:
         keys = key
-    args = (params, frames, mem, keys)
+    return params, frames, mem, keys
+
+
+def compile_step(params, cfg, batch: int, frames_mode: str = "newest"):
+    """(compiled step, its inputs, compile seconds, XLA FLOPs)."""
+    fn = guidance.make_guided_step(cfg, batched=batch > 1, donate=True)
+    args = step_inputs(params, cfg, batch, frames_mode)
     t0 = time.perf_counter()
-    lowered = fn.lower(*args)
-    compiled = lowered.compile()
+    compiled = fn.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     try:
         ca = compiled.cost_analysis()
@@ -89,9 +152,46 @@ def bench_one(params, cfg, batch: int, repeats: int):
         flops = float(ca.get("flops", float("nan")))
     except Exception:
         flops = float("nan")
-    med, p90 = time_compiled(compiled, args, repeats)
+    return compiled, args, compile_s, flops
+
+
+def bench_one(params, cfg, batch: int, repeats: int, frames_mode: str = "newest"):
+    compiled, args, compile_s, flops = compile_step(params, cfg, batch, frames_mode)
+    med, p90, _ = time_compiled(compiled, args, repeats, thread_memory=True)
     return {"compile_s": compile_s, "median_s": med, "p90_s": p90, "flops": flops,
-            "flops_per_s": flops / med if med > 0 else float("nan")}
+            "flops_per_s": flops / med if med > 0 else float("nan"), "frames": frames_mode}
+
+
+def compare_cache(params, cfg, batch: int, rounds: int, per_round: int):
+    """Before/after of the latent cache in ONE process, interleaved: each round times
+    `per_round` calls of the window path (all T+1 frames re-encoded, the behaviour before the
+    cache) then `per_round` calls of the newest-frame path, so machine-load drift hits both."""
+    c_old, a_old, comp_old, _ = compile_step(params, cfg, batch, "window")
+    c_new, a_new, comp_new, _ = compile_step(params, cfg, batch, "newest")
+    a_old, a_new = list(a_old), list(a_new)
+    for c, a in ((c_old, a_old), (c_new, a_new)):  # warm-up
+        out = c(*a)
+        a[2] = out[1]
+        jax.block_until_ready(out)
+    t_old, t_new = [], []
+    for r in range(rounds):
+        order = ((c_old, a_old, t_old), (c_new, a_new, t_new))
+        for c, a, ts in (order if r % 2 == 0 else order[::-1]):
+            for _ in range(per_round):
+                t0 = time.perf_counter()
+                out = c(*a)
+                jax.block_until_ready(out)
+                ts.append(time.perf_counter() - t0)
+                a[2] = out[1]
+    res = {
+        "batch": batch, "rounds": rounds, "per_round": per_round,
+        "window_reencode": {"median_s": float(np.median(t_old)), "p90_s": float(np.percentile(t_old, 90)),
+                            "compile_s": comp_old},
+        "newest_cached": {"median_s": float(np.median(t_new)), "p90_s": float(np.percentile(t_new, 90)),
+                          "compile_s": comp_new},
+    }
+    res["saving_s"] = res["window_reencode"]["median_s"] - res["newest_cached"]["median_s"]
+    return res
 
 
 def breakdown(params, cfg, repeats: int):
@@ -106,6 +206,7 @@ def breakdown(params, cfg, repeats: int):
 
     enc = jax.jit(lambda p, f: guidance.encode_frames(p, cfg, f))
     latents = enc(params, frames)
+    enc1 = jax.jit(lambda p, f, m: guidance.context_latents(p, cfg, f, m)[0])
     ctx = jax.jit(lambda p, z: policy.encode_context(p.policy, cfg.policy, z))
     c_t = ctx(params, latents)
     chain = jax.random.normal(key, (cfg.policy.num_diffusion_steps, n, cfg.policy.horizon, 2))
@@ -117,75 +218,127 @@ def breakdown(params, cfg, repeats: int):
     vcm = jax.jit(lambda f, m: guidance.score_novelty(cfg, f, m))
     scores = vcm(finals, mem)
     upd = jax.jit(lambda st, x, sc: cem.update(st, x, sc, g.top_r, g.min_std))
+    t1 = cfg.policy.context_frames
     parts = {
-        "vae_encode": (enc, (params, frames)),
+        f"vae_encode ({t1} context frames, no cache)": (enc, (params, frames)),
+        "vae_encode (newest frame + latent cache push)": (enc1, (params, frames[-1], mem)),
         "context_transformer": (ctx, (params, latents)),
         f"dp_sampling (N={n}, K={cfg.policy.num_diffusion_steps})": (dp, (params, c_t, noise, chain)),
-        f"world_model_rollout (N={n}, stride={g.rollout_stride})": (wm, (params, latents, wps, key)),
+        f"world_model_rollout (N={n}, stride={g.rollout_stride}, steps={cfg.world_model.sample_steps})":
+            (wm, (params, latents, wps, key)),
         f"vcm_matching (N={n} x M={g.db_capacity}, {g.cost})": (vcm, (finals, mem)),
         "cem_update": (upd, (mem.cem, noise, scores)),
     }
     out = {}
     for name, (f, a) in parts.items():
-        med, p90 = time_compiled(f, a, repeats)
+        med, p90, _ = time_compiled(f, a, repeats)
         out[name] = {"median_s": med, "p90_s": p90}
-        print(f"  {name:55s} {med * 1e3:9.2f} ms  (p90 {p90 * 1e3:.2f})", flush=True)
+        print(f"  {name:62s} {med * 1e3:9.2f} ms  (p90 {p90 * 1e3:.2f})", flush=True)
     return out
+
+
+def sweep_points(base, quick: bool):
+    """(label, cfg) of the sweeps; --quick keeps a few points of each axis."""
+    g = base.guidance
+    h = base.policy.horizon
+    ns = (8, 32) if quick else (8, 16, 32, 64, 128)
+    ls = (1, 2) if quick else (1, 2, 3)
+    steps = (1, 3) if quick else (1, 2, 3, 5)
+    strides = (4, h) if quick else sorted({1, 2, 4, h})
+    ms = (64, 256) if quick else (64, 256, 1024)
+    pts = []
+    for n in ns:
+        pts.append((f"N={n}", base.replace(guidance={"num_candidates": n, "top_r": min(g.top_r, n)})))
+    for L in ls:
+        pts.append((f"L={L}", base.replace(guidance={"cem_iters": L})))
+    for st in steps:
+        pts.append((f"wm sample_steps={st}", base.replace(world_model={"sample_steps": st})))
+    for s in strides:
+        if h % s == 0:
+            pts.append((f"rollout_stride={s}", base.replace(guidance={"rollout_stride": s})))
+    for m in ms:
+        pts.append((f"M={m}", base.replace(guidance={"db_capacity": m})))
+    return pts
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--strategy", default="vanderer")
-    ap.add_argument("--batch", default="1,16", help="comma list of environment batch sizes")
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--sweep", action="store_true", help="sweep N, L, rollout stride and DB size")
+    ap.add_argument("--batch", default="1,16", help="comma list of environment batch sizes (preset row)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed calls per row (default 10; --quick: 5)")
+    ap.add_argument("--frames", choices=("newest", "window"), default="newest",
+                    help="newest: the newest frame only, context latents cached (the drivers' path); "
+                         "window: all T+1 context frames re-encoded each call")
+    ap.add_argument("--sweep", action="store_true", help="sweep N, L, WM sample steps, rollout stride, DB size")
+    ap.add_argument("--quick", action="store_true", help="a few sweep points, batch 1, 5 repeats (CPU)")
+    ap.add_argument("--full", action="store_true", help="every sweep point at batch 1 and 16 (GPU)")
+    ap.add_argument("--sweep-batch", default=None, help="batch sizes of the sweep rows (default 1; --full: 1,16)")
     ap.add_argument("--breakdown", action="store_true", help="time the parts of one step")
+    ap.add_argument("--compare-cache", action="store_true",
+                    help="latent cache before/after, interleaved in this process")
+    ap.add_argument("--compare-rounds", type=int, default=6)
+    ap.add_argument("--peak-flops", type=float, default=None, help="peak FLOP/s for the utilisation column")
+    ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if args.repeats is None:
+        args.repeats = 5 if args.quick else 10
+    if args.quick:
+        args.sweep = True
+    if args.full:
+        args.sweep = True
+    sweep_batch = [int(x) for x in (args.sweep_batch or ("1,16" if args.full else "1")).split(",")]
 
     base = get_preset(args.preset).replace(guidance={"strategy": args.strategy, "variance_threshold": 0.0})
     params = pretrained.random_params(base, jax.random.key(0), args.strategy)
     dev = device_name()
-    peak = peak_for(dev)
-    print(f"device: {dev}   jax {jax.__version__}   preset {args.preset}   strategy {args.strategy}")
+    peak, peak_note = peak_for(dev, args.peak_flops)
+    print(f"device: {dev}   jax {jax.__version__}   preset {args.preset}   strategy {args.strategy}   "
+          f"frames {args.frames}")
+    print(f"peak: {peak / 1e12:.3f} TFLOP/s ({peak_note})" if peak else f"peak: n/a ({peak_note})")
+    print("FLOPs: XLA cost analysis of the compiled step (scan/while bodies counted once)")
     rows = []
 
     def run_row(label, cfg, batch):
-        r = bench_one(params, cfg, batch, args.repeats)
-        r.update({"setting": label, "batch": batch})
+        r = bench_one(params, cfg, batch, args.repeats, args.frames)
+        r.update({"setting": label, "batch": batch,
+                  "utilisation": r["flops_per_s"] / peak if peak else None})
         util = f"{100 * r['flops_per_s'] / peak:6.2f}%" if peak else "   n/a"
         print(f"{label:40s} B={batch:<3d} compile {r['compile_s']:7.2f} s  median {r['median_s'] * 1e3:9.2f} ms"
-              f"  p90 {r['p90_s'] * 1e3:9.2f} ms  {r['flops'] / 1e9:9.2f} GFLOP  "
-              f"{r['flops_per_s'] / 1e12:7.3f} TFLOP/s  peak {util}", flush=True)
+              f"  p90 {r['p90_s'] * 1e3:9.2f} ms  {r['flops'] / 1e9:9.3f} GFLOP  "
+              f"{r['flops_per_s'] / 1e12:7.4f} TFLOP/s  peak {util}", flush=True)
         rows.append(r)
 
     g = base.guidance
-    for b in [int(x) for x in args.batch.split(",")]:
-        run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, M={g.db_capacity})",
-                base, b)
+    for b in [int(x) for x in args.batch.split(",") if x]:
+        run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
+                f"K_wm={base.world_model.sample_steps}, M={g.db_capacity})", base, b)
     if args.sweep:
-        for n in (8, 16, 32, 64, 128):
-            run_row(f"N={n}", base.replace(guidance={"num_candidates": n, "top_r": min(g.top_r, n)}), 1)
-        for L in (1, 2, 3):
-            run_row(f"L={L}", base.replace(guidance={"cem_iters": L}), 1)
-        h = base.policy.horizon
-        for s in sorted({1, 2, 4, h}):
-            run_row(f"rollout_stride={s}", base.replace(guidance={"rollout_stride": s}), 1)
-        for st in sorted({1, 2, 3, 5}):
-            run_row(f"wm sample_steps={st}", base.replace(world_model={"sample_steps": st}), 1)
-        for m in (64, 256, 1024):
-            run_row(f"M={m}", base.replace(guidance={"db_capacity": m}), 1)
+        for label, cfg in sweep_points(base, args.quick):
+            for b in sweep_batch:
+                run_row(label, cfg, b)
+    cache = None
+    if args.compare_cache:
+        cache = compare_cache(params, base, 1, args.compare_rounds, max(2, args.repeats // 2))
+        w, c = cache["window_reencode"], cache["newest_cached"]
+        print(f"latent cache, interleaved ({cache['rounds']} rounds x {cache['per_round']} calls each): "
+              f"re-encode window median {w['median_s'] * 1e3:.1f} ms (p90 {w['p90_s'] * 1e3:.1f}), "
+              f"newest frame + cache {c['median_s'] * 1e3:.1f} ms (p90 {c['p90_s'] * 1e3:.1f}), "
+              f"saving {cache['saving_s'] * 1e3:.1f} ms", flush=True)
     parts = None
     if args.breakdown:
         print("breakdown (each part jitted on its own):")
         parts = breakdown(params, base, args.repeats)
+    tag = f"_{args.tag}" if args.tag else ""
     out = args.out or os.path.join(os.path.dirname(__file__), "results",
-                                   f"guidance_latency_{socket.gethostname()}_{args.preset}.json")
+                                   f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:
         json.dump({"device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
-                   "rows": rows, "breakdown": parts}, f, indent=2)
+                   "peak_flops": peak, "peak_note": peak_note, "frames": args.frames,
+                   "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts},
+                  f, indent=2)
     print(f"wrote {out}")
 
 

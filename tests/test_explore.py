@@ -1,6 +1,7 @@
 """Exploration drivers and the `vanderer explore` CLI, on the tiny preset with random nets."""
 
 import json
+import logging
 import os
 
 import jax
@@ -23,13 +24,17 @@ def setup():
     return params, env
 
 
-def test_scan_driver_matches_python_driver_and_is_deterministic(setup):
+def test_scan_driver_matches_python_driver_and_is_deterministic(setup, caplog):
     params, env = setup
     key = jax.random.key(5)
     s1, _, t1 = explore.run_episode_jit(params, TINY, env, key, CALLS)
     s2, _, t2 = explore.run_episode_jit(params, TINY, env, key, CALLS)
     np.testing.assert_array_equal(np.asarray(t1.positions), np.asarray(t2.positions))  # bit-identical
-    s3, t3, timing, _ = explore.explore(params, TINY, env, key, CALLS, progress=False)
+    with caplog.at_level(logging.WARNING), jax.log_compiles():
+        s3, t3, timing, _ = explore.explore(params, TINY, env, key, CALLS, progress=False)
+    # the Python driver compiles its guided step once: no recompile across calls
+    compiles = [r for r in caplog.records if "Compiling jit(guided_step)" in r.getMessage()]
+    assert len(compiles) == 1, [r.getMessage()[:120] for r in compiles]
     np.testing.assert_allclose(np.asarray(t3.positions), np.asarray(t1.positions), atol=1e-3)
     assert t1.positions.shape == (CALLS, TINY.env.substeps, 2)
     assert t1.candidates.shape == (CALLS, TINY.guidance.num_candidates, TINY.policy.horizon, 2)

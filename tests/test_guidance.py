@@ -74,7 +74,8 @@ def test_vmap_over_environments_equals_single_runs(params):
     wb, mb, ib = batched(params, frames, mem2, keys)
     for e in range(2):
         w, m, i = single(params, frames[e], mem, keys[e])
-        np.testing.assert_allclose(np.asarray(wb[e]), np.asarray(w), rtol=1e-5, atol=1e-5)
+        # metres; float32 noise of the batched vs single program (vmap reorders reductions)
+        np.testing.assert_allclose(np.asarray(wb[e]), np.asarray(w), rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(np.asarray(ib.novelty[e]), np.asarray(i.novelty), rtol=1e-5, atol=1e-5)
 
 
@@ -123,3 +124,75 @@ def test_bad_config_values():
         TINY.replace(guidance={"strategy": "nope"})
     with pytest.raises(ValueError, match="divisible"):
         TINY.replace(policy={"horizon": 7})
+
+
+def _window_runs(params, cfg, calls, key):
+    """The same frames and keys two ways: all T+1 context frames re-encoded every call (a sliding
+    window padded with the first frame), and the newest frame only (latent cache in memory)."""
+    full = guidance.make_guided_step(cfg)
+    cached = guidance.make_guided_step(cfg)
+    m_full = guidance.init_memory(params, cfg)
+    m_cached = guidance.init_memory(params, cfg)
+    s = cfg.vae.image_size
+    window = None
+    outs = []
+    for i in range(calls):
+        k_f, k_s = jax.random.split(jax.random.fold_in(key, i))
+        rgb = jax.random.randint(k_f, (s, s, 3), 0, 256).astype(jnp.uint8)
+        window = (jnp.repeat(rgb[None], cfg.policy.context_frames, 0) if window is None
+                  else jnp.concatenate([window[1:], rgb[None]], 0))
+        wf, m_full, i_f = full(params, window, m_full, k_s)
+        wc, m_cached, i_c = cached(params, rgb, m_cached, k_s)
+        outs.append((wf, i_f, wc, i_c, window))
+    return outs, m_full, m_cached
+
+
+@pytest.mark.parametrize("strategy", ["vanderer", "greedy"])
+def test_latent_cache_matches_reencoding(params, strategy):
+    """Encoding only the newest frame and carrying the context latents in memory gives the same
+    plans (same key -> same chosen waypoints) as re-encoding the whole window every call."""
+    cfg = TINY.replace(guidance={"strategy": strategy, "variance_threshold": 0.0, "db_stride": 1})
+    outs, m_full, m_cached = _window_runs(params, cfg, 4, jax.random.key(11))
+    for wf, i_f, wc, i_c, window in outs:
+        np.testing.assert_allclose(np.asarray(wc), np.asarray(wf), rtol=1e-4, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(i_c.chosen), np.asarray(i_f.chosen))
+        np.testing.assert_allclose(np.asarray(i_c.candidates), np.asarray(i_f.candidates), rtol=1e-4, atol=1e-4)
+    # the cache holds the latents of the last window, as encoding it afresh gives
+    want = guidance.encode_frames(params, cfg, outs[-1][4])
+    np.testing.assert_allclose(np.asarray(m_cached.context), np.asarray(want), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(m_cached.database), np.asarray(m_full.database), rtol=1e-4, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(m_cached.valid), np.asarray(m_full.valid))
+    np.testing.assert_allclose(np.asarray(m_cached.cem.mean), np.asarray(m_full.cem.mean), rtol=1e-4, atol=1e-4)
+
+
+def test_latent_cache_nomad_keeps_raw_frames(params):
+    cfg = TINY.replace(guidance={"strategy": "nomad"})
+    outs, _, m_cached = _window_runs(params, cfg, 2, jax.random.key(12))
+    for wf, _, wc, _, _ in outs:
+        np.testing.assert_allclose(np.asarray(wc), np.asarray(wf), rtol=1e-4, atol=1e-4)
+    assert m_cached.context.dtype == jnp.uint8
+    np.testing.assert_array_equal(np.asarray(m_cached.context), np.asarray(outs[-1][4]))
+
+
+def test_no_recompiles_across_calls_and_memory_is_donated(params):
+    cfg = TINY.replace(guidance={"variance_threshold": 0.0})
+    step = guidance.make_guided_step(cfg, donate=True)
+    memory = guidance.init_memory(params, cfg)
+    s = cfg.vae.image_size
+    frames = [jax.random.randint(jax.random.key(i), (s, s, 3), 0, 256).astype(jnp.uint8) for i in range(3)]
+    keys = list(jax.random.split(jax.random.key(0), 3))
+    for i in range(3):
+        old = memory
+        _, memory, _ = step(params, frames[i], memory, keys[i])
+        assert old.database.is_deleted()  # donated: the ring buffer is updated in place
+        assert step._cache_size() == 1  # the fresh memory and the returned one share one compile
+    assert bool(memory.has_context)
+
+
+def test_newest_frame_needs_the_cache(params):
+    mem = guidance.init_memory(params, TINY)._replace(context=None)
+    with pytest.raises(ValueError, match="latent cache"):
+        guidance.guided_step(params, TINY, _frames(jax.random.key(0))[0], mem, jax.random.key(0))
+    guidance.validate_inputs(TINY, jnp.zeros((32, 32, 3), jnp.uint8), newest_only=True)
+    with pytest.raises(ValueError, match="newest frame"):
+        guidance.validate_inputs(TINY, jnp.zeros((4, 32, 32, 1), jnp.uint8), newest_only=True)

@@ -7,7 +7,10 @@ Two drivers over the same pure pieces:
 - `run_episode(...)`: the whole run as ONE jittable function (`lax.scan` over calls), for batched
   sweeps: `jax.jit(jax.vmap(run_episode, ...))` over seeds (and towns), as purejaxrl does.
 
-Both produce the same `EpisodeTrace` for the same key (tested).
+Both produce the same `EpisodeTrace` for the same key (tested). Both pass the guided step only
+the newest camera frame: the context window lives, as VAE latents (NoMaD: raw frames), in the
+carried `guidance.Memory` (`memory.context`), so each call encodes one frame instead of T+1.
+The Python driver donates the memory's buffers to the step (the ring buffer is updated in place).
 """
 
 from __future__ import annotations
@@ -42,12 +45,17 @@ class EpisodeTrace(NamedTuple):
 
 
 def _push_frame(frames, rgb):
-    """Slide the context window: drop the oldest frame, append the newest."""
+    """Slide a raw-frame context window: drop the oldest frame, append the newest.
+
+    The drivers no longer carry frames (the latent cache in `guidance.Memory` does); kept for
+    callers that build (T+1, S, S, 3) windows themselves.
+    """
     return jnp.concatenate([frames[1:], rgb[None]], axis=0)
 
 
 def _initial_frames(cfg: Preset, rgb):
-    # Before the robot has a history, the first frame stands in for the missing ones.
+    # Before the robot has a history, the first frame stands in for the missing ones (the
+    # latent cache does the same on its first call).
     return jnp.repeat(rgb[None], cfg.policy.context_frames, axis=0)
 
 
@@ -69,20 +77,18 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
     """
     k_reset, k_run = jax.random.split(key) if reset_key is None else (reset_key, key)
     state = env.reset(k_reset)
-    frames = _initial_frames(cfg, state.obs["rgb"])
     memory = guidance.init_memory(params, cfg)
     start = _pose(state)
 
     def one_call(carry, k):
-        state, frames, memory = carry
+        state, memory = carry
         oracle = dict(env=env, env_state=state) if guidance.needs_env(cfg) else {}
-        wp, memory, info = guidance._guided_step(params, cfg, frames, memory, k, **oracle)
+        # newest frame only: the older context latents are cached in memory.context
+        wp, memory, info = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k, **oracle)
         state = env.step(state, wp)
-        frames = _push_frame(frames, state.obs["rgb"])
-        return (state, frames, memory), _record(state, wp, info)
+        return (state, memory), _record(state, wp, info)
 
-    (state, frames, memory), rec = jax.lax.scan(one_call, (state, frames, memory),
-                                                jax.random.split(k_run, num_calls))
+    (state, memory), rec = jax.lax.scan(one_call, (state, memory), jax.random.split(k_run, num_calls))
     return state, memory, EpisodeTrace(*rec, start_pose=start)
 
 
@@ -99,9 +105,9 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
     k_reset, k_run = jax.random.split(key)
     step_env = jax.jit(env.step)
     oracle = guidance.needs_env(cfg)
-    step_policy = guidance.make_guided_step(cfg, env=env if oracle else None)
+    # memory is donated: the step updates the database ring buffer and latent cache in place
+    step_policy = guidance.make_guided_step(cfg, donate=True, env=env if oracle else None)
     state = jax.jit(env.reset)(k_reset)
-    frames = _initial_frames(cfg, state.obs["rgb"])
     memory = guidance.init_memory(params, cfg)
     start = _pose(state)
     keys = jax.random.split(k_run, num_calls)
@@ -110,12 +116,11 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
     for i in tqdm(range(num_calls), disable=not progress, desc=f"explore {cfg.guidance.strategy}",
                   unit="call"):
         t0 = time.perf_counter()
-        wp, memory, info = step_policy(params, frames, memory, keys[i], state if oracle else None)
+        wp, memory, info = step_policy(params, state.obs["rgb"], memory, keys[i], state if oracle else None)
         wp.block_until_ready()
         t1 = time.perf_counter()
         state = step_env(state, wp)
-        frames = _push_frame(frames, state.obs["rgb"])
-        frames.block_until_ready()
+        state.obs["rgb"].block_until_ready()
         t2 = time.perf_counter()
         policy_s.append(t1 - t0)
         env_s.append(t2 - t1)
@@ -125,7 +130,7 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
     stacked = [jnp.stack(x) for x in zip(*recs)]
     trace = EpisodeTrace(*stacked, start_pose=start)
     timing = {
-        "first_policy_call_s": policy_s[0],  # includes compilation
+        "first_policy_call_s": policy_s[0],  # includes compilation (or a persistent-cache load)
         "policy_call_s_median": float(np.median(policy_s[1:])) if num_calls > 1 else policy_s[0],
         "env_call_s_median": float(np.median(env_s[1:])) if num_calls > 1 else env_s[0],
     }

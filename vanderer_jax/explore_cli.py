@@ -3,6 +3,10 @@
 Writes metrics.json (area_m2, path_length_m, apl_m, pf_percent, policy_calls, seconds per call),
 trajectory.npz (positions at every simulation step), map.png (top-down map: red path, green start
 star, blue end star) and, with --video, video.mp4 (ego view beside the map).
+
+Compiled programs persist across runs: `vanderer` turns on JAX's persistent compilation cache
+(`cli.enable_compilation_cache`: directory $VANDERER_JAX_CACHE, default ~/.cache/vanderer_jax/xla),
+so a second run of the same preset and method loads the guided step instead of compiling it.
 """
 
 from __future__ import annotations
@@ -67,6 +71,10 @@ def run(args) -> int:
     import jax
     import numpy as np
 
+    if not jax.config.jax_compilation_cache_dir:  # run() called without `vanderer`'s main
+        from vanderer_jax.cli import enable_compilation_cache
+
+        enable_compilation_cache()
     from vanderer_jax import explore, pretrained
     from vanderer_jax.env import make_env
     from vanderer_jax.env import maps
@@ -95,6 +103,9 @@ def run(args) -> int:
         "town": args.town, "method": method, "seed": args.seed, "preset": cfg.name,
         "cost": cfg.guidance.cost, "wall_s": wall, "weights": weights_note,
         "git_commit": git_commit(), "machine": machine_name(),
+        # `vanderer` (cli.main) enables JAX's persistent compilation cache (VANDERER_JAX_CACHE,
+        # default ~/.cache/vanderer_jax/xla): with a warm cache first_policy_call_s is a cache load
+        "compilation_cache_dir": jax.config.jax_compilation_cache_dir,
     })
     os.makedirs(args.out, exist_ok=True)
     positions = np.asarray(trace.positions).reshape(-1, 2)

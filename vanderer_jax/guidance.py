@@ -1,7 +1,7 @@
 """One guided step of VANDERER and of every baseline / ablation, as ONE jitted pure function.
 
 `guided_step(params, cfg, frames, memory, key) -> (waypoints, memory, info)` does DESIGN.md
-section 1 steps 1-6: VAE encode of the context frames, context transformer, N initial noises from
+section 1 steps 1-6: VAE encode of the context frames (or of the newest frame only, see below), context transformer, N initial noises from
 the persistent CEM distribution, K-step DDPM for all candidates (common random numbers per
 candidate, so noise -> action is a deterministic map), world-model rollout of all candidates,
 curiosity (VCM) novelty of the final predicted latents against the database, L CEM iterations
@@ -27,6 +27,16 @@ The oracles need the environment (static) and its state: `guided_step(..., env=e
 env_state=state)`. They read the evaluation-only pose, so they are upper bounds, never methods.
 
 Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
+
+Latent cache. `frames` may be either
+  (T+1, S, S, 3) uint8, the context frames oldest first: all T+1 are VAE-encoded (the original
+             semantics) and their latents replace `memory.context`; or
+  (S, S, 3) uint8, the NEWEST frame only: only it is encoded; its latent is pushed onto the
+             context latents carried in `memory.context` (oldest out). On the first such call
+             (`memory.has_context` False) it fills the whole window, as the drivers' first-frame
+             padding did. This saves T VAE encodes per call; the drivers use it.
+The choice is static (by `frames.ndim`), so each form compiles once. NoMaD works on raw frames:
+for it `memory.context` holds the (T+1, S, S, 3) uint8 frames instead of latents.
 """
 
 from __future__ import annotations
@@ -69,6 +79,10 @@ class Memory(NamedTuple):
     rnd_opt: Any  # its optax state
     visited: Any = None  # oracle_novelty: (V, 2) visited positions ring buffer (None otherwise)
     visited_valid: Any = None  # (V,) bool
+    # Latent cache: the context window of the last call, oldest first, the current view last.
+    # (T+1, h, w, c) float32 VAE latents; nomad: (T+1, S, S, 3) uint8 raw frames.
+    context: Any = None
+    has_context: Any = None  # () bool: `context` holds real frames (False until the first call)
 
 
 class StepInfo(NamedTuple):
@@ -104,9 +118,17 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
     if g.strategy == "oracle_novelty":
         visited = jnp.zeros((g.visited_capacity, 2), jnp.float32)
         visited_valid = jnp.zeros((g.visited_capacity,), bool)
+    t1 = cfg.policy.context_frames
+    if g.strategy == "nomad":
+        s = cfg.nomad.image_size
+        context = jnp.zeros((cfg.nomad.context_frames, s, s, 3), jnp.uint8)
+    else:
+        context = jnp.zeros((t1, *latent_shape), jnp.float32)
     return Memory(
         visited=visited,
         visited_valid=visited_valid,
+        context=context,
+        has_context=jnp.zeros((), bool),
         database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
         valid=jnp.zeros((g.db_capacity,), bool),
         insert_at=jnp.zeros((), jnp.int32),
@@ -124,6 +146,50 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
 def encode_frames(params: GuidanceParams, cfg: Preset, frames: jax.Array) -> jax.Array:
     """(T+1, S, S, 3) uint8 -> (T+1, h, w, c) scaled latents."""
     return vae_net.vae_encode(params.vae, cfg.vae, frames)
+
+
+def push_context(context, has_context, new):
+    """Slide a context window (F, ...) by one: oldest out, `new` (...) in; fill it if empty."""
+    pushed = jnp.concatenate([context[1:], new[None].astype(context.dtype)], axis=0)
+    filled = jnp.broadcast_to(new[None].astype(context.dtype), context.shape)
+    return jnp.where(has_context, pushed, filled)
+
+
+def _check_cache(memory: Memory) -> None:
+    if memory.context is None or memory.has_context is None:
+        raise ValueError("a newest-frame-only call needs memory.context (the latent cache): build the "
+                         "memory with init_memory(params, cfg), or pass all (T+1, S, S, 3) context frames")
+
+
+def context_latents(params: GuidanceParams, cfg: Preset, frames, memory: Memory):
+    """The call's context latents (T+1, h, w, c) and the memory with its latent cache updated.
+
+    frames (T+1, S, S, 3): encode all (no cache); frames (S, S, 3): encode only this newest
+    frame and push its latent onto `memory.context`.
+    """
+    if frames.ndim == 4:
+        latents = encode_frames(params, cfg, frames)
+    elif frames.ndim == 3:
+        _check_cache(memory)
+        z = encode_frames(params, cfg, frames[None])[0]
+        latents = push_context(memory.context, memory.has_context, z)
+    else:
+        raise ValueError(f"frames must be (T+1, S, S, 3) context frames or (S, S, 3) the newest frame, "
+                         f"got shape {tuple(frames.shape)}")
+    return latents, memory._replace(context=latents, has_context=jnp.ones((), bool))
+
+
+def context_frames_raw(frames, memory: Memory):
+    """NoMaD's raw-frame context window (T+1, S, S, 3) uint8, from all frames or the newest one."""
+    if frames.ndim == 4:
+        ctx = frames
+    elif frames.ndim == 3:
+        _check_cache(memory)
+        ctx = push_context(memory.context, memory.has_context, frames)
+    else:
+        raise ValueError(f"frames must be (T+1, S, S, 3) context frames or (S, S, 3) the newest frame, "
+                         f"got shape {tuple(frames.shape)}")
+    return ctx, memory._replace(context=ctx, has_context=jnp.ones((), bool))
 
 
 def noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
@@ -253,6 +319,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     h_steps = pc.horizon
 
     if strategy == "nomad":
+        frames, memory = context_frames_raw(frames, memory)
         c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
         x_T = jax.random.normal(k_final, (n, cfg.nomad.horizon, 2))
         chain = jax.random.normal(k_chain, (cfg.nomad.num_diffusion_steps, n, cfg.nomad.horizon, 2))
@@ -265,7 +332,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         memory = memory._replace(calls=memory.calls + 1)
         return cands[0], memory, info
 
-    latents = encode_frames(params, cfg, frames)
+    latents, memory = context_latents(params, cfg, frames, memory)
     memory = _insert(memory, cfg, latents[-1])  # the current view is "visited" from now on
     if strategy == "oracle_novelty":
         slot = memory.calls % g.visited_capacity
@@ -386,28 +453,35 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
 guided_step = jax.jit(_guided_step, static_argnames=("cfg", "env"))
 guided_step.__doc__ = """guided_step(params, cfg, frames, memory, key) -> (waypoints (H, 2), memory, info)
 
-frames: (T+1, S, S, 3) uint8, oldest first, the current frame last. Jitted; `cfg` is static.
-Batch environments with `jax.vmap(guided_step, in_axes=(None, None, 0, 0, 0))`: see
-`batched_guided_step`.
+frames: (T+1, S, S, 3) uint8, oldest first, the current frame last (all encoded), or (S, S, 3)
+uint8, the newest frame only (only it is encoded; the older context latents come from
+`memory.context`, which every call updates). Jitted; `cfg` is static. Batch environments with
+`make_guided_step(cfg, batched=True)` (a vmap over frames, memory and key).
 """
 
 
 def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, env=None):
     """A jitted step specialised to `cfg`: `step(params, frames, memory, key, env_state=None)`.
 
+    `frames` as for `guided_step`: (T+1, S, S, 3) context frames, or (S, S, 3) the newest frame
+    only (latent cache in `memory.context`; each form compiles once).
+
     `donate=True` lets XLA reuse the memory's buffers in place (the caller must not reuse the
     memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory,
     key and env_state (params shared). `env` is needed by the oracle strategies only.
     """
 
-    def fn(params, frames, memory, key, env_state=None):
+    def guided_step(params, frames, memory, key, env_state=None):
         return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state)
 
+    fn = guided_step
     if batched:
         vfn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))
 
-        def fn(params, frames, memory, key, env_state=None):
+        def batched_guided_step(params, frames, memory, key, env_state=None):
             return vfn(params, frames, memory, key, env_state)
+
+        fn = batched_guided_step
 
     return jax.jit(fn, donate_argnums=(2,) if donate else ())
 
@@ -416,12 +490,19 @@ def needs_env(cfg: Preset) -> bool:
     return cfg.guidance.strategy in ORACLES
 
 
-def validate_inputs(cfg: Preset, frames, memory: Memory | None = None) -> None:
-    """Shape checks at the public boundary (outside jit), with messages that say what was expected."""
+def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_only: bool = False) -> None:
+    """Shape checks at the public boundary (outside jit), with messages that say what was expected.
+
+    `newest_only=True` checks the latent-cache form: (..., S, S, 3), the newest frame only.
+    """
     s = cfg.vae.image_size
     t1 = cfg.policy.context_frames
     shape = tuple(frames.shape)
-    if shape[-4:] != (t1, s, s, 3):
+    if newest_only:
+        if shape[-3:] != (s, s, 3):
+            raise ValueError(f"frames must have shape (..., {s}, {s}, 3) (the newest frame, uint8 RGB), "
+                             f"got {shape}")
+    elif shape[-4:] != (t1, s, s, 3):
         raise ValueError(f"frames must have shape (..., {t1}, {s}, {s}, 3) (context frames, oldest first, "
                          f"uint8 RGB), got {shape}")
     if frames.dtype != jnp.uint8:
