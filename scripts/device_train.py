@@ -78,6 +78,8 @@ def parse(argv=None):
     p.add_argument("--chunk-calls", type=int, default=50)
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
+    p.add_argument("--share", action="append", default=[], metavar="STAGE=W",
+                   help=f"override a stage's budget weight (defaults {WEIGHTS}); repeatable")
     p.add_argument("--vae-from", default=None,
                    help="without the vae stage: encode with the VAE shipped in this weights folder "
                         "(e.g. vanderer_jax/weights) instead of training one")
@@ -212,6 +214,11 @@ def main_train(args) -> int:
     from vanderer_jax.train import trainers as tr
     from vanderer_jax.train.checkpoint import config_dict
 
+    for kv in args.share:
+        k, _, v = kv.partition("=")
+        if k not in WEIGHTS or not v:
+            raise ValueError(f"--share {kv!r}: expected STAGE=W with STAGE in {sorted(WEIGHTS)}")
+        WEIGHTS[k] = float(v)
     run = Run(args)
     preset = get_preset(args.preset)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
