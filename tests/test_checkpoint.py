@@ -93,6 +93,15 @@ def test_config_mismatch_and_corruption(tmp_path):
         load_params(path, _params())
 
 
+def test_inference_only_fields_may_differ(tmp_path):
+    from vanderer_jax.config import WorldModelConfig
+    cfg = WorldModelConfig(width=32, depth=1, heads=2, sample_steps=3)
+    path = save_params(tmp_path / "wm.msgpack", _params(), {"config": cfg})
+    load_params(path, _params(), expected_config=dataclasses.replace(cfg, sample_steps=1))  # sampling only
+    with pytest.raises(ValueError, match="prediction_type"):
+        load_params(path, _params(), expected_config=dataclasses.replace(cfg, prediction_type="epsilon"))
+
+
 def test_load_weights_per_town_fallback(tmp_path):
     base, town = _params(0), _params(3)
     save_params(tmp_path / "policy.msgpack", base, {"config": CFG})

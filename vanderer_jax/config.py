@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 STRATEGIES = (
     "vanderer",  # CEM over the DP's initial noise, VCM novelty (ours)
@@ -142,6 +142,9 @@ class NoMaDConfig:
 @dataclass(frozen=True)
 class WorldModelConfig:
     """CDiT navigation world model over VAE latents."""
+
+    # may differ from the config the weights were trained with (checked by weight loading)
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sample_steps",)
 
     context_frames: int = 4
     patch_size: int = 2

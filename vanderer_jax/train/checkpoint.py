@@ -116,7 +116,11 @@ def _config_diffs(stored: dict, expected_config) -> list[str]:
             elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
                 defaults[f.name] = config_dict({"v": f.default_factory()})["v"]  # type: ignore[misc]
     diffs = []
+    # settings that only change how trained weights are used (e.g. the number of sampling steps)
+    free = set(getattr(expected_config, "INFERENCE_ONLY", ()))
     for k, v in want.items():
+        if k in free:
+            continue
         if k in stored:
             if stored[k] != v:
                 diffs.append(f"{k}: file has {stored[k]!r}, expected {v!r}")
