@@ -73,8 +73,16 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--numpy-repeats", type=int, default=1, help="0 skips the numpy baseline")
     p.add_argument("--pair-batch", type=int, default=None, help="novelty's pair_batch (default: automatic)")
+    p.add_argument("--preset-shape", choices=["cpu", "paper"], default=None,
+                   help="N, M of the cpu preset's guided step (16, 128) or the paper's (32, 256)")
+    p.add_argument("--compare-reference", action="store_true",
+                   help="also time matching._novelty_reference (the per-pair kernel, i.e. novelty before "
+                        "issue #8) and the GEMM path (gemm=True), interleaved with the default "
+                        "dispatch in one process")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/matching_<host>.json)")
     args = p.parse_args(argv)
+    if args.preset_shape:
+        args.n, args.m = {"cpu": (16, 128), "paper": (32, 256)}[args.preset_shape]
 
     import jax
 
@@ -124,11 +132,38 @@ def main(argv=None) -> int:
                 nts.append(time.perf_counter() - t0)
             np_ms = 1e3 * float(np.median(nts))
             diff = float(np.max(np.abs(np.asarray(out) - ref)))
+        variants = {}
+        if args.compare_reference:  # same process, interleaved rounds, each compiled apart
+            pb = args.pair_batch or matching.default_pair_batch(cost, *shape)
+            pb = min(pb, args.n * args.m)
+            fns = {"default": compiled}
+            for name, f in (("reference", lambda p_, d_, v_, cost=cost: matching._novelty_reference(
+                                p_, d_, v_, k, cost, args.stride, pb)),  # the kernel before issue #8
+                            ("gemm", lambda p_, d_, v_, cost=cost: matching._novelty(
+                                p_, d_, v_, k, cost, args.stride, pb, gemm=True))):
+                t0 = time.perf_counter()
+                fns[name] = jax.jit(f).lower(*xs).compile()
+                variants[name] = dict(compile_s=time.perf_counter() - t0, ms=[])
+                fns[name](*xs).block_until_ready()
+            variants["default"] = dict(compile_s=compile_s, ms=[])
+            for rep in range(args.repeats):
+                order = list(fns) if rep % 2 == 0 else list(fns)[::-1]
+                for name in order:
+                    t0 = time.perf_counter()
+                    fns[name](*xs).block_until_ready()
+                    variants[name]["ms"].append(1e3 * (time.perf_counter() - t0))
+            for name, v in variants.items():
+                v["ms_median"] = float(np.median(v["ms"]))
+                v["ms_min"] = float(np.min(v["ms"]))
+                v["max_abs_diff_vs_reference"] = float(np.max(np.abs(
+                    np.asarray(fns[name](*xs)) - np.asarray(fns["reference"](*xs)))))
+            print("   interleaved (median / min ms): " + ", ".join(
+                f"{n} {v['ms_median']:.1f} / {v['ms_min']:.1f}" for n, v in variants.items()))
         ratio = np_ms / jax_ms if np_ms else None
         pb = args.pair_batch or matching.default_pair_batch(cost, *shape)
         rows.append(dict(cost=cost, pair_batch=min(pb, args.n * args.m), compile_s=compile_s, jax_ms_median=jax_ms, jax_ms_all=[1e3 * t for t in times],
                          numpy_ms=np_ms, speedup_vs_numpy=ratio, max_abs_diff=diff,
-                         jax_us_per_pair=1e3 * jax_ms / (args.n * args.m)))
+                         jax_us_per_pair=1e3 * jax_ms / (args.n * args.m), interleaved=variants or None))
         print(f"{cost:15s} {compile_s:10.2f} {jax_ms:10.1f} "
               f"{np_ms if np_ms is not None else float('nan'):10.1f} "
               f"{ratio if ratio is not None else float('nan'):6.1f}x  {diff if diff is not None else '-'}")

@@ -358,3 +358,57 @@ def test_novelty_inside_jit_vmap_and_no_recompilation():
     dbs, valids = jnp.stack([db, db[::-1]]), jnp.stack([valid, valid[::-1]])
     vm = jax.vmap(lambda p, d, v: matching.novelty(p, d, v, 16, "paper"))(jnp.stack([p1, p2]), dbs, valids)
     np.testing.assert_allclose(vm[1], matching.novelty(p2, dbs[1], valids[1], 16, "paper"), rtol=1e-6)
+
+
+# ---------------------------------------------------------------- GEMM path == per-pair kernel
+@pytest.mark.parametrize("n_blocks_tie", [False, True])
+def test_argmin_axis1_is_numpy_argmin(n_blocks_tie):
+    r = np.random.default_rng(int(n_blocks_tie))
+    x = (r.integers(0, 3, (3, 32, 40)) if n_blocks_tie else r.random((3, 32, 40))).astype(np.float32)
+    x[1, :, 5] = 0.0  # a column of ties across every block
+    got = jax.jit(matching._argmin_axis1, static_argnums=1)(x, 8)
+    np.testing.assert_array_equal(got, x.argmin(1))
+
+
+@pytest.mark.parametrize("cost", COSTS)
+@pytest.mark.parametrize("stride,integer", [(1, False), (1, True), (2, False), (2, True)])
+def test_gemm_novelty_equals_reference(cost, stride, integer):
+    r = np.random.default_rng(stride + 2 * integer)
+    if integer:  # exact, ties everywhere: the cross-block tie fallback runs
+        pred = r.integers(0, 3, (5, 8, 8, 4)).astype(np.float32)
+        db = r.integers(0, 3, (7, 8, 8, 4)).astype(np.float32)
+    else:
+        pred = r.standard_normal((5, 8, 8, 4)).astype(np.float32)
+        db = r.standard_normal((7, 8, 8, 4)).astype(np.float32)
+        db[2] = pred[4] + 0.01 * r.standard_normal((8, 8, 4))
+    db[5] = np.nan  # garbage in an unused slot
+    valid = np.array([True, True, True, False, True, False, True])
+    want = matching._novelty_reference(pred, db, valid, 16, cost, stride, 4)
+    for pb in (1, 3, 1000):  # tiles of 1 entry, 3 entries (7 padded to 9), all pairs at once
+        got = matching._novelty(pred, db, valid, 16, cost, stride, pb, gemm=True)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    prepared = matching.prepare_database(db, valid)
+    np.testing.assert_allclose(matching.novelty_prepared(pred, prepared, 16, cost, stride),
+                               matching.novelty(pred, db, valid, 16, cost, stride), rtol=1e-6)
+    bad = pred.copy()
+    bad[1, 0, 0, 0] = np.inf
+    out = np.asarray(matching._novelty(bad, db, valid, 16, cost, stride, 4, gemm=True))
+    assert np.isnan(out[1]) and np.isfinite(out[[0, 2, 3, 4]]).all()
+
+
+def test_prepared_database_reused_inside_jit():
+    r = np.random.default_rng(12)
+    db = r.standard_normal((6, 8, 8, 4)).astype(np.float32)
+    valid = np.array([1, 1, 0, 1, 0, 1], bool)
+    preds = r.standard_normal((2, 4, 8, 8, 4)).astype(np.float32)
+
+    @jax.jit
+    def two_iterations(preds, db, valid):  # one prepare, two CEM iterations
+        pdb = matching.prepare_database(db, valid)
+        return jnp.stack([matching.novelty_prepared(p, pdb, 16, "unmatched_far") for p in preds])
+
+    got = two_iterations(preds, db, valid)
+    for i in range(2):
+        np.testing.assert_allclose(got[i], np_novelty("unmatched_far", preds[i], db, valid, 16), rtol=1e-5)
+    with pytest.raises(ValueError, match="pred must be"):
+        matching.novelty_prepared(preds[0, :, :4], matching.prepare_database(db, valid), 16)

@@ -21,7 +21,7 @@ DESIGN.md section 1.5 and REFERENCES.md "Does visual novelty track unvisited pla
 from __future__ import annotations
 
 from functools import partial
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -370,7 +370,9 @@ def default_pair_batch(cost: str, h: int, w: int, c: int, backend: str | None = 
 
 
 @partial(jax.jit, static_argnames=("top_k", "cost", "stride", "pair_batch"))
-def _novelty(pred, database, valid, top_k: int, cost: str, stride: int, pair_batch: int):
+def _novelty_reference(pred, database, valid, top_k: int, cost: str, stride: int, pair_batch: int):
+    """The per-pair kernel: every (candidate, entry) pair through `_PAIR_COSTS` (direct-difference
+    distance matrix, hierarchical argmins), `pair_batch` pairs at a time."""
     lead = pred.shape[:-3]
     M = database.shape[0]
     q = pred.reshape((-1,) + pred.shape[-3:])
@@ -389,15 +391,206 @@ def _novelty(pred, database, valid, top_k: int, cost: str, stride: int, pair_bat
     return jnp.min(costs, axis=1).reshape(lead)
 
 
+
+# ---------------------------------------------------------------- fast novelty (GEMM + hierarchical argmin)
+class PreparedDatabase(NamedTuple):
+    """Database-side tensors of `novelty`, computed once per database state (`prepare_database`)
+    and shared by every candidate and every CEM iteration of a guided step. A pytree of arrays."""
+
+    entries: jax.Array  # (M, h, w, c) the raw entries (exact NN distances are taken from these)
+    row_b: jax.Array  # (M*Q, c+1) [|b_j - mu|^2, b_j - mu]: query -> entry search, as one GEMM
+    col_b: jax.Array  # (M*Q, c+1) [1, b_j - mu]: entry -> query search
+    mu: jax.Array  # (c,) rounded mean of the valid entries (shrinks |a|^2, |b|^2: less cancellation)
+    finite: jax.Array  # (M,) bool: entry is all-finite
+    valid: jax.Array  # (M,) bool
+
+
+@jax.jit
+def _prepare_database(database, valid):
+    M, h, w, c = database.shape
+    flat = database.reshape(M, h * w, c)
+    ok = valid[:, None, None] & jnp.isfinite(flat)
+    cnt = jnp.maximum(jnp.sum(valid) * (h * w), 1).astype(flat.dtype)
+    # rounded to an integer: removes a large common offset, keeps integer-valued maps integer
+    # (exact GEMMs, exact ties)
+    mu = jnp.round(jnp.sum(jnp.where(ok, flat, 0.0), axis=(0, 1)) / cnt)
+    bc = (flat - mu).reshape(M * h * w, c)
+    bb = jnp.sum(bc * bc, axis=-1, keepdims=True)
+    return PreparedDatabase(entries=database, row_b=jnp.concatenate([bb, bc], -1),
+                            col_b=jnp.concatenate([jnp.ones_like(bb), bc], -1), mu=mu,
+                            finite=jnp.all(jnp.isfinite(flat), axis=(1, 2)), valid=valid)
+
+
+def prepare_database(database: jax.Array, valid: jax.Array) -> PreparedDatabase:
+    """The database-side tensors of `novelty` (M, h, w, c) + valid (M,) bool, once per guided
+    step; pass the result to `novelty_prepared` for every batch of candidates. Jitted."""
+    if jnp.ndim(database) != 4:
+        raise ValueError(f"database must be (M, h, w, c), got shape {jnp.shape(database)}")
+    M = database.shape[0]
+    if M < 1:
+        raise ValueError("database needs at least one entry (mark unused slots invalid instead)")
+    if jnp.shape(valid) != (M,) or jnp.result_type(valid) != jnp.bool_:
+        raise ValueError(f"valid must be a ({M},) bool mask over database entries, got "
+                         f"shape {jnp.shape(valid)} dtype {jnp.result_type(valid)}")
+    return _prepare_database(database, valid)
+
+
+def _argmin_axis1(x: jax.Array, block: int) -> jax.Array:
+    """First (lowest-index) argmin of a materialised (B, n, L) array along axis 1, from two
+    vertical min-reductions (no select pass over x): per block of `block` consecutive rows the
+    block minimum, and per in-block offset the minimum over blocks. If only one block attains a
+    column's minimum, the first offset attaining it among the offset minima is its offset in that
+    block (exact); columns with ties across blocks take the full first-equal pass, which runs
+    only if x has such a column (`lax.cond`; under an outer vmap both branches run)."""
+    B, n, L = x.shape
+    if block <= 1 or n % block or n == block:
+        return _first_equal(x, jnp.min(x, axis=1, keepdims=True), 1)
+    nb = n // block
+    x4 = x.reshape(B, nb, block, L)
+    bmin, tmin = jnp.min(x4, axis=2), jnp.min(x4, axis=1)  # (B, nb, L), (B, block, L)
+    bmin, tmin = lax.optimization_barrier((bmin, tmin))  # two reductions, not re-fused into users
+    m = jnp.min(bmin, axis=1, keepdims=True)
+    fast = _first_equal(bmin, m, 1) * block + _first_equal(tmin, m, 1)
+    ambiguous = jnp.sum(bmin == m, axis=1) > 1
+    return lax.cond(jnp.any(ambiguous), lambda: jnp.where(ambiguous, _first_equal(x, m, 1), fast),
+                    lambda: fast)
+
+
+def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride: int):
+    """Costs (nc, E) of nc queries q (nc, P, c) (a: the same, centred) against entries
+    e0 .. e0+E-1: both nearest-neighbour searches as GEMMs over all E entries at once."""
+    M, h, w, c = pdb.entries.shape
+    nc = q.shape[0]
+    P = Q = h * w
+    hi = lax.Precision.HIGHEST
+    brow = lax.dynamic_slice_in_dim(pdb.row_b, e0 * Q, E * Q)  # (E*Q, c+1)
+    bcol = lax.dynamic_slice_in_dim(pdb.col_b, e0 * Q, E * Q)
+    dims = (((1,), (1,)), ((), ()))
+    # query -> entry: argmin_j |b_j|^2 - 2 a_i.b_j (|a_i|^2 is constant along the search);
+    # laid out (E, Q, nc*P) so that the search is a reduction over a major axis (vectorised)
+    arow = jnp.concatenate([jnp.ones((nc * P, 1), a.dtype), -2.0 * a.reshape(nc * P, c)], -1)
+    s_row = lax.dot_general(brow, arow, dims, precision=hi).reshape(E, Q, nc * P)
+    # entry -> query: argmin_i |a_i|^2 - 2 a_i.b_j (|b_j|^2 is constant), laid out (nc, P, E*Q)
+    af = a.reshape(nc * P, c)
+    acol = jnp.concatenate([jnp.sum(af * af, axis=-1, keepdims=True), -2.0 * af], -1)
+    nn_ab = jnp.minimum(_argmin_axis1(s_row, w), Q - 1).reshape(E, nc, P).transpose(1, 0, 2)
+    if cost == "unmatched_far":  # needs no matching, only the query -> entry neighbours
+        nn_ba = jnp.zeros((nc, E, Q), jnp.int32)
+    else:
+        s_col = lax.dot_general(acol, bcol, dims, precision=hi).reshape(nc, P, E * Q)
+        nn_ba = jnp.minimum(_argmin_axis1(s_col, w), P - 1).reshape(nc, E, Q)
+    ent = lax.dynamic_slice_in_dim(pdb.entries, e0, E).reshape(E, Q, c)
+    ok = lax.dynamic_slice_in_dim(pdb.finite, e0, E)[None, :] & jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None]
+
+    def pair(qn, nab, nba, e):
+        if cost == "unmatched_far" or cost == "paper":
+            nn_d = jnp.sqrt(jnp.sum(jnp.square(qn - e[nab]), axis=-1))
+        if cost == "unmatched_far":
+            return _top_k_mean(nn_d, jnp.ones(nn_d.shape, bool), top_k)
+        if stride == 1:
+            matched = nba[nab] == jnp.arange(P, dtype=jnp.int32)
+        else:
+            xy1, _, conv = _hop(nab, nba, _seeds(h, w, stride), 10)
+            matched = jnp.zeros((P,), bool).at[xy1].max(conv)
+        if cost == "match_fraction":
+            return 1.0 - jnp.sum(matched) / P
+        return _paper_from(matched, nn_d, top_k)
+
+    res = jax.vmap(jax.vmap(pair, (None, 0, 0, 0)), (0, 0, 0, None))(q, nn_ab, nn_ba, ent)
+    return jnp.where(ok, res, jnp.nan).astype(q.dtype)
+
+
+def _aligned_l2_all(q, pdb: PreparedDatabase, top_k: int):
+    M, h, w, c = pdb.entries.shape
+    ent = pdb.entries.reshape(M, h * w, c)
+    d = jnp.sqrt(jnp.sum(jnp.square(q[:, None] - ent[None]), axis=-1))  # (N, M, P)
+    ok = jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None] & pdb.finite[None, :]
+    tk = jax.vmap(jax.vmap(lambda v: _top_k_mean(v, jnp.ones(v.shape, bool), top_k)))(d)
+    return jnp.where(ok, tk, jnp.nan).astype(q.dtype)
+
+
+def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
+    """(candidates, entries) per tile: whole entries first, so the GEMMs are wide."""
+    E = max(1, min(M, pair_batch))
+    return max(1, min(N, pair_batch // E)), E
+
+
+# Backends on which "paper" and "match_fraction" take the GEMM path of `novelty` (`_tile`);
+# elsewhere they keep the per-pair direct-difference kernel (`_novelty_reference`), which measured
+# ~15 % faster for them on the 2-core CPU (benchmarks/NOTES.md). Not yet measured on a GPU.
+GEMM_MATCHING_BACKENDS: tuple[str, ...] = ()
+
+
+def _use_gemm(cost: str, gemm: bool | None) -> bool:
+    if gemm is not None:
+        return gemm
+    return cost in ("unmatched_far", "aligned_l2") or jax.default_backend() in GEMM_MATCHING_BACKENDS
+
+
+def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride: int, pair_batch: int,
+                      gemm: bool | None = None):
+    lead = pred.shape[:-3]
+    M, h, w, c = pdb.entries.shape
+    if not _use_gemm(cost, gemm):
+        return _novelty_reference(pred, pdb.entries, pdb.valid, top_k, cost, stride, pair_batch)
+    q = pred.reshape((-1, h * w, c))
+    N = q.shape[0]
+    if cost == "aligned_l2":
+        costs = _aligned_l2_all(q, pdb, top_k)
+    else:
+        nc, E = _tile_shape(N, M, pair_batch)
+        n_ch, n_cb = -(-M // E), -(-N // nc)
+        if n_ch * E != M:  # pad with copies of entry 0 (finite, sliced off below)
+            pad = n_ch * E - M
+            pdb = pdb._replace(
+                entries=jnp.concatenate([pdb.entries, jnp.repeat(pdb.entries[:1], pad, 0)]),
+                row_b=jnp.concatenate([pdb.row_b, jnp.repeat(pdb.row_b[: h * w], pad, 0)]),
+                col_b=jnp.concatenate([pdb.col_b, jnp.repeat(pdb.col_b[: h * w], pad, 0)]),
+                finite=jnp.concatenate([pdb.finite, jnp.repeat(pdb.finite[:1], pad, 0)]))
+        qp = jnp.concatenate([q, jnp.repeat(q[:1], n_cb * nc - N, 0)]) if n_cb * nc != N else q
+        qc = (qp - pdb.mu).reshape(n_cb, nc, h * w, c)
+        qp = qp.reshape(n_cb, nc, h * w, c)
+
+        def one(t):  # tile t = candidate block * n_ch + entry chunk
+            cb, ch = t // n_ch, t % n_ch
+            return _tile(qp[cb], qc[cb], pdb, ch * E, E, top_k, cost, stride)
+
+        tiles = lax.map(one, jnp.arange(n_cb * n_ch, dtype=jnp.int32))  # (n_cb*n_ch, nc, E)
+        costs = tiles.reshape(n_cb, n_ch, nc, E).transpose(0, 2, 1, 3).reshape(n_cb * nc, n_ch * E)
+        costs = costs[:N, :M]
+    costs = jnp.where(pdb.valid[None, :], costs, jnp.inf)
+    return jnp.min(costs, axis=1).reshape(lead)
+
+
+@partial(jax.jit, static_argnames=("top_k", "cost", "stride", "pair_batch", "gemm"))
+def _novelty(pred, database, valid, top_k: int, cost: str, stride: int, pair_batch: int,
+             gemm: bool | None = None):
+    """`novelty` after its checks; gemm=None: the faster path for this cost and backend,
+    True / False forces the GEMM path (`_tile`) / the per-pair kernel (`_novelty_reference`)."""
+    if not _use_gemm(cost, gemm):
+        return _novelty_reference(pred, database, valid, top_k, cost, stride, pair_batch)
+    return _novelty_prepared(pred, _prepare_database(database, valid), top_k, cost, stride, pair_batch, True)
+
+
+_novelty_prepared_jit = jax.jit(_novelty_prepared, static_argnames=("top_k", "cost", "stride", "pair_batch", "gemm"))
+
+
 def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
             cost: str = "paper", stride: int = 1, pair_batch: int | None = None) -> jax.Array:
     """Novelty n(pred) = min over valid database entries of the pair cost D(pred, entry).
 
     pred (..., h, w, c) with any leading candidate axes; database (M, h, w, c); valid (M,) bool.
     Returns shape pred.shape[:-3]: +inf where no entry is valid, NaN where pred (or a valid
-    entry) is non-finite. All candidate x entry pairs are one vmapped computation, taken
-    `pair_batch` pairs at a time (`lax.map`; default `default_pair_batch`) to bound memory.
+    entry) is non-finite. All candidate x entry pairs are one computation, taken `pair_batch`
+    pairs at a time (`lax.map`; default `default_pair_batch`) to bound memory.
     Jitted (top_k, cost, stride, pair_batch static); callable inside an outer jit.
+
+    Two kernels, same values (tests/test_matching.py checks them against each other and numpy):
+    "unmatched_far" and "aligned_l2" (and, on backends in GEMM_MATCHING_BACKENDS, all costs)
+    take the GEMM path: both nearest-neighbour searches of a candidate against a tile of entries
+    as GEMMs over [|b|^2, b] / [|a|^2, a] (database side precomputed once, `prepare_database`),
+    lowest-index argmins from two vertical block-min reductions; the others keep the per-pair
+    direct-difference kernel (`_novelty_reference`), measured as fast on the 2-core CPU.
     """
     _check_cost(cost)
     if jnp.ndim(pred) < 3:
@@ -422,3 +615,24 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
     elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
         raise ValueError(f"pair_batch must be an int >= 1 or None, got {pair_batch!r}")
     return _novelty(pred, database, valid, int(top_k), cost, int(stride), int(min(pair_batch, n_pairs)))
+
+
+def novelty_prepared(pred: jax.Array, prepared: PreparedDatabase, top_k: int, cost: str = "paper",
+                     stride: int = 1, pair_batch: int | None = None) -> jax.Array:
+    """`novelty` against a `prepare_database` result: the same values, with the database-side
+    work (centring, norms, the GEMM operands, finiteness) done once for all calls that share
+    the database state (e.g. every CEM iteration of one guided step). Callable inside a jit."""
+    _check_cost(cost)
+    M, h, w, c = prepared.entries.shape
+    if jnp.ndim(pred) < 3 or pred.shape[-3:] != (h, w, c):
+        raise ValueError(f"pred must be (..., {h}, {w}, {c}) to match the database, got shape {jnp.shape(pred)}")
+    n = int(np.prod(pred.shape[:-3], dtype=np.int64))
+    if n < 1:
+        raise ValueError(f"pred holds no candidate: shape {pred.shape}")
+    _check_top_k(top_k, h * w)
+    _check_stride(stride, shape=(h, w))
+    if pair_batch is None:
+        pair_batch = default_pair_batch(cost, h, w, c)
+    elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
+        raise ValueError(f"pair_batch must be an int >= 1 or None, got {pair_batch!r}")
+    return _novelty_prepared_jit(pred, prepared, int(top_k), cost, int(stride), int(min(pair_batch, n * M)))
