@@ -501,7 +501,9 @@ def main(argv=None) -> dict:
         coll = collision_rates(runs)
         coll_info = {"runs": runs, "wall_s_compile_included": walls}
 
-    res = {"preset": args.preset, "towns": towns_list, "data": src,
+    from vanderer_jax.data.collect import town_hash
+    from vanderer_jax.env.towns import TOWN_NAMES
+    res = {"preset": args.preset, "towns": towns_list, "data": src, "town_hash": town_hash(TOWN_NAMES),
            "weights": "random-init" if args.random_init else weights,
            "device": ccs.device_name(), "git_commit": ccs.git_commit(), "date": time.strftime("%Y-%m-%d %H:%M:%S"),
            "settings": {"methods": methods, "samples": args.samples, "horizon": H,

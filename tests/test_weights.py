@@ -29,10 +29,17 @@ def test_weights_are_shipped_and_small():
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_towns_unchanged_under_shipped_weights(name):
-    """Weights trained on other towns would silently be wrong: the town definitions' hash must match."""
+    """Weights trained on other towns would silently be wrong: the town definitions' hash must match
+    the training data's, or the weights must have been re-measured on the current towns and passed
+    (scripts/revalidate_weights.py stamps `validated_town_hashes` with the evidence)."""
     m = _manifest(name)
-    assert m["town_hash"] == town_hash(TOWN_NAMES), (
-        f"{name}: the towns changed since these weights were trained; retrain them")
+    current = town_hash(TOWN_NAMES)
+    validated = [s for s in m.get("validated_town_hashes", []) if s["town_hash"] == current]
+    assert m["town_hash"] == current or validated, (
+        f"{name}: the towns changed since these weights were trained; retrain them "
+        "(or re-measure and stamp them with scripts/revalidate_weights.py)")
+    for s in validated:  # a stamp names its evidence, which must be in the repository
+        assert os.path.exists(os.path.join(os.path.dirname(__file__), "..", s["evidence"])), s
 
 
 def test_shipped_weights_load_with_their_configs():
