@@ -35,6 +35,8 @@ def parser(desc: str) -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help="weights folder (default: shipped)")
     p.add_argument("--random-init", action="store_true", help="untrained nets (smoke test only)")
     p.add_argument("--force", action="store_true", help="redo finished runs")
+    p.add_argument("--group-towns", action="store_true",
+                   help="with --calls: run each method's towns as ONE batched program (one compile per method)")
     return p
 
 
@@ -48,6 +50,12 @@ def sweep(args, methods: list[tuple[str, str | None]]):
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = get_preset(args.preset)
     results = []
+    if getattr(args, "group_towns", False):
+        if not args.calls:
+            raise SystemExit("--group-towns needs --calls (one call count for every town)")
+        specs = [RunSpec(m, t, s, c) for m, c in methods for t in towns for s in seeds]
+        return run_sweep(specs, cfg, runs_dir(args), args.calls, force=args.force,
+                         weights_dir=args.weights, random_init=args.random_init, group_towns=True)
     for town in towns:
         calls = args.calls or CALLS[town]
         specs = [RunSpec(m, town, s, c) for m, c in methods for s in seeds]
