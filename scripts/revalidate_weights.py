@@ -55,7 +55,7 @@ def figures_for(name: str, ev: dict) -> tuple[dict, list[str]]:
         fig[t] = {"min_fde_median_m": r["median"], "min_fde_mean_m": r["mean"]}
         if method == "ours" and r["median"] > MIN_FDE_MEDIAN_MAX_M:
             fails.append(f"{t} minFDE median {r['median']:.2f} m > {MIN_FDE_MEDIAN_MAX_M}")
-    coll = (ev.get("collisions") or {}).get(method)
+    coll = (ev.get("collisions") or {}).get("random" if method == "ours" else method)  # keyed by strategy
     if not coll or any(t not in coll for t in towns):
         fails.append("no collision runs in the evidence (run eval_policy with --pf-calls-per-start > 0)")
     else:
