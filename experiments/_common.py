@@ -35,6 +35,8 @@ def parser(desc: str) -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None, help="weights folder (default: shipped)")
     p.add_argument("--random-init", action="store_true", help="untrained nets (smoke test only)")
     p.add_argument("--force", action="store_true", help="redo finished runs")
+    p.add_argument("--report-only", action="store_true",
+                   help="run nothing: build the tables from the finished runs in the runs folder")
     p.add_argument("--group-towns", action="store_true",
                    help="with --calls: run each method's towns as ONE batched program (one compile per method)")
     return p
@@ -50,6 +52,18 @@ def sweep(args, methods: list[tuple[str, str | None]]):
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = get_preset(args.preset)
     results = []
+    if getattr(args, "report_only", False):
+        import json
+
+        from vanderer_jax.sweep import result_path
+        for m, c in methods:
+            for t in towns:
+                for s in seeds:
+                    path = result_path(runs_dir(args), RunSpec(m, t, s, c))
+                    if os.path.exists(path):
+                        with open(path) as f:
+                            results.append(json.load(f))
+        return results
     if getattr(args, "group_towns", False):
         if not args.calls:
             raise SystemExit("--group-towns needs --calls (one call count for every town)")
@@ -82,6 +96,8 @@ def mean_std(vals):
 
 def fmt(ms, digits=0):
     m, s = ms
+    if np.isnan(m):
+        return "not run"
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
