@@ -421,17 +421,21 @@ def _prepare_database(database, valid):
                             finite=jnp.all(jnp.isfinite(flat), axis=(1, 2)), valid=valid)
 
 
-def prepare_database(database: jax.Array, valid: jax.Array) -> PreparedDatabase:
-    """The database-side tensors of `novelty` (M, h, w, c) + valid (M,) bool, once per guided
-    step; pass the result to `novelty_prepared` for every batch of candidates. Jitted."""
-    if jnp.ndim(database) != 4:
-        raise ValueError(f"database must be (M, h, w, c), got shape {jnp.shape(database)}")
+def _check_valid_mask(database, valid) -> None:
     M = database.shape[0]
     if M < 1:
         raise ValueError("database needs at least one entry (mark unused slots invalid instead)")
     if jnp.shape(valid) != (M,) or jnp.result_type(valid) != jnp.bool_:
         raise ValueError(f"valid must be a ({M},) bool mask over database entries, got "
                          f"shape {jnp.shape(valid)} dtype {jnp.result_type(valid)}")
+
+
+def prepare_database(database: jax.Array, valid: jax.Array) -> PreparedDatabase:
+    """The database-side tensors of `novelty` (M, h, w, c) + valid (M,) bool, once per guided
+    step; pass the result to `novelty_prepared` for every batch of candidates. Jitted."""
+    if jnp.ndim(database) != 4:
+        raise ValueError(f"database must be (M, h, w, c), got shape {jnp.shape(database)}")
+    _check_valid_mask(database, valid)
     return _prepare_database(database, valid)
 
 
@@ -600,12 +604,8 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
                          f"{pred.shape}, got {jnp.shape(database)}")
     if int(np.prod(pred.shape[:-3], dtype=np.int64)) < 1:
         raise ValueError(f"pred holds no candidate: shape {pred.shape}")
+    _check_valid_mask(database, valid)
     M = database.shape[0]
-    if M < 1:
-        raise ValueError("database needs at least one entry (mark unused slots invalid instead)")
-    if jnp.shape(valid) != (M,) or jnp.result_type(valid) != jnp.bool_:
-        raise ValueError(f"valid must be a ({M},) bool mask over database entries, got "
-                         f"shape {jnp.shape(valid)} dtype {jnp.result_type(valid)}")
     h, w, c = database.shape[1:]
     _check_top_k(top_k, h * w)
     _check_stride(stride, shape=(h, w))
