@@ -126,8 +126,7 @@ def _add_noise(schedule, original, noise, timesteps):
 def predict_x0(schedule: Schedule, model_output: jax.Array, timestep, sample: jax.Array,
                clip_sample: bool = True) -> jax.Array:
     """x0 from an epsilon prediction: (x_t - sqrt(1 - ab_t) eps) / sqrt(ab_t), optionally in [-1, 1]."""
-    x0 = ((sample - _per_sample(schedule.sqrt_one_minus_alphas_cumprod, timestep, sample) * model_output)
-          / _per_sample(schedule.sqrt_alphas_cumprod, timestep, sample))
+    x0, _ = x0_and_eps(schedule, model_output, timestep, sample, "epsilon")
     return jnp.clip(x0, -1.0, 1.0) if clip_sample else x0
 
 
