@@ -343,9 +343,10 @@ def main_train(args) -> int:
         scale = vm.get("scale_factor") or (vm.get("config") or {}).get("scale_factor")
         vcfg = dataclasses.replace(vcfg, scale_factor=float(scale))
         vae_extra = {"vae_sha256": vm.get("sha256"), "vae_from": args.vae_from}
-        if vm.get("town_hash") != run.manifest["town_hash"]:
+        # trained on these towns, or re-measured on them and stamped (scripts/revalidate_weights.py)
+        if run.manifest["town_hash"] not in {vm.get("town_hash"), *(v.get("town_hash") for v in vm.get("validated_town_hashes") or [])}:
             raise ValueError(f"the VAE in {args.vae_from} was trained on other towns "
-                             f"({vm.get('town_hash')} != {run.manifest['town_hash']})")
+                             f"({vm.get('town_hash')} != {run.manifest['town_hash']}) and not revalidated on these")
         log(f"vae: loaded from {args.vae_from} (scale factor {vcfg.scale_factor:.4f})")
     if need_latents:
         if vae_params is None:
