@@ -32,8 +32,18 @@ def table(results, methods, towns):
 if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--oracles", action="store_true", help="add the two diagnostic oracle rows")
+    p.add_argument("--only", default=None,
+                   help="run only these rows, e.g. 'rnd,vanderer,vanderer:paper' (the table still "
+                        "shows every row from the finished runs)")
     args = p.parse_args()
     methods = METHODS + (ORACLES if args.oracles else [])
+    if args.only:
+        keys = {f"{m}:{c}" if c else m: (m, c) for m, c in METHODS + ORACLES}
+        unknown = [k for k in args.only.split(",") if k not in keys]
+        if unknown:
+            raise SystemExit(f"--only: unknown rows {unknown}; choose from {sorted(keys)}")
+        sweep(args, [keys[k] for k in args.only.split(",")])
+        args.report_only = True
     res = sweep(args, methods)
     towns = args.towns.split(",")
     write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"), table(res, methods, towns))

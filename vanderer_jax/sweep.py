@@ -161,8 +161,61 @@ def config_dict(cfg: Preset) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def pending(specs: Iterable[RunSpec], out_dir: str, force: bool) -> list[RunSpec]:
-    return [s for s in specs if force or not os.path.exists(result_path(out_dir, s))]
+def _as_json(x):
+    return json.loads(json.dumps(x))
+
+
+# Guidance fields that only the visual-curiosity score reads: a run of a strategy that scores no
+# visual novelty does not go stale when they change (e.g. a new default cost).
+VCM_FIELDS = ("cost", "top_k_fraction", "match_stride", "patch_position_weight")
+_NO_VCM = ("nomad", "random", "oracle_novelty")
+
+
+def _config_diff(old, new, prefix="") -> list[str]:
+    """Dotted keys where the stored config differs from the current one. Keys the stored one
+    lacks are skipped: an option added later, at its default, leaves old runs as they were."""
+    if not (isinstance(old, dict) and isinstance(new, dict)):
+        return [] if old == new else [prefix.rstrip(".")]
+    out = []
+    for k in old:
+        if k in new:
+            out += _config_diff(old[k], new[k], f"{prefix}{k}.")
+        else:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | None:
+    """Why a finished run's JSON does not hold the run this sweep would make (None if it does):
+    other weights, another call count, or a config that differs in a field the run's strategy
+    reads. Reusing such a file would put numbers from other nets into a table that names the
+    current ones."""
+    if result.get("weights") != _as_json(weights):
+        return f"weights {result.get('weights')} != {weights}"
+    if result.get("policy_calls") != num_calls:
+        return f"policy_calls {result.get('policy_calls')} != {num_calls}"
+    diff = _config_diff(_as_json(result.get("config") or {}), _as_json(config))
+    if result.get("method") in _NO_VCM:
+        diff = [k for k in diff if k not in {f"guidance.{f}" for f in VCM_FIELDS}]
+    return f"config differs in {diff}" if diff else None
+
+
+def pending(specs: Iterable[RunSpec], out_dir: str, force: bool, current=None,
+            num_calls: int | None = None, log=print) -> list[RunSpec]:
+    """The specs to run: all with `force`, else those without a result file, and (when
+    `current(spec) -> (config_dict, weights_hashes)` is given) those whose file is stale."""
+    todo = []
+    for s in specs:
+        path = result_path(out_dir, s)
+        if force or not os.path.exists(path):
+            todo.append(s)
+        elif current is not None:
+            with open(path) as f:
+                why = stale_reason(json.load(f), *current(s), num_calls)
+            if why:
+                log(f"sweep: {s.run_id} is stale ({why}); rerunning it")
+                todo.append(s)
+    return todo
 
 
 def _same_params(a, b) -> bool:
@@ -202,12 +255,17 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
     make_env = make_env or default_make_env
     mesh = distributed.make_mesh(devices)
     writer = distributed.is_writer()
-    todo = pending(specs, out_dir, force)
-    bar = tqdm(total=len(todo), disable=not progress or not writer, desc="sweep", unit="run")
     commit, machine = git_commit(), machine_name()
     done: dict[str, dict] = {}
+    setups: dict[tuple, tuple] = {}
 
     def setup(method, cost, town):
+        key = (method, cost, town)
+        if key not in setups:
+            setups[key] = _setup(method, cost, town)
+        return setups[key]
+
+    def _setup(method, cost, town):
         g = {"strategy": method}
         if cost:
             g["cost"] = cost
@@ -218,6 +276,14 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             params, cfg, manifests = pretrained.load_params(cfg, method, town=town, weights_dir=weights_dir)
             hashes = {k: v.get("sha256", "?")[:16] for k, v in manifests.items()}
         return cfg, params, hashes
+
+    def current(spec):
+        cfg, _, hashes = setup(spec.method, spec.cost, spec.town)
+        return config_dict(cfg), hashes
+
+    todo = pending(specs, out_dir, force, current=current, num_calls=num_calls,
+                   log=print if writer else (lambda *_: None))
+    bar = tqdm(total=len(todo), disable=not progress or not writer, desc="sweep", unit="run")
 
     # batches: (method, cost, [towns], [per-town cfg], [per-town params], [per-town hashes], [specs])
     batches = []
