@@ -57,7 +57,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from vanderer_jax import matching  # noqa: E402
-from vanderer_jax.config import COSTS, GuidanceConfig, Preset, get_preset  # noqa: E402
+from vanderer_jax.config import COSTS, DESCRIPTORS, GuidanceConfig, Preset, get_preset  # noqa: E402
 
 CATEGORIES = ("revisit", "turned", "other_lane", "opposite", "cross_street", "other_streets")
 LABELS = {"revisit": "same place & heading", "turned": "turned 10-20 deg", "other_lane": "other lane",
@@ -498,15 +498,38 @@ def context_poses(poses, offset: int, spacing: float, frames: int = 4) -> np.nda
 
 
 # ============================================================================ scoring and timing
+def split_spec(spec: str) -> tuple[str, str]:
+    """A study row "cost" or "cost+descriptor" -> (cost, descriptor); descriptor default "patch"."""
+    cost, _, desc = spec.partition("+")
+    desc = desc or "patch"
+    if cost not in COSTS or desc not in DESCRIPTORS:
+        raise ValueError(f"cost spec {spec!r}: want COST[+DESCRIPTOR], COST in {COSTS}, DESCRIPTOR in {DESCRIPTORS}")
+    return cost, desc
+
+
+def parse_costs(text: str) -> tuple[str, ...]:
+    specs = tuple(s.strip() for s in text.split(",") if s.strip())
+    for s in specs:
+        split_spec(s)
+    if not specs:
+        raise ValueError("--costs names no cost")
+    return specs
+
+
+def _novelty_of(spec: str, q, db, valid, k: int, stride: int, pair_batch=None):
+    cost, desc = split_spec(spec)
+    d = (lambda x: x) if cost == "aligned_l2" else (lambda x: matching.patch_descriptors(x, desc))
+    return matching.novelty(d(q), d(db), valid, k, cost=cost, stride=stride, pair_batch=pair_batch)
+
+
 def novelty_scores(queries, database, cfg: Preset, costs=COSTS) -> dict:
-    """{cost: (P,) novelty of each query latent against the whole database}."""
+    """{cost spec: (P,) novelty of each query latent against the whole database}."""
     q = jnp.asarray(queries, jnp.float32)
     db = jnp.asarray(database, jnp.float32)
     h, w, _ = db.shape[1:]
     valid = jnp.ones((db.shape[0],), bool)
     k = cfg.guidance.top_k(h * w)
-    return {c: np.asarray(matching.novelty(q, db, valid, k, cost=c, stride=cfg.guidance.match_stride))
-            for c in costs}
+    return {c: np.asarray(_novelty_of(c, q, db, valid, k, cfg.guidance.match_stride)) for c in costs}
 
 
 def time_costs(queries, database, cfg: Preset, costs=COSTS, repeats: int = 3, max_queries: int = 32,
@@ -526,11 +549,10 @@ def time_costs(queries, database, cfg: Preset, costs=COSTS, repeats: int = 3, ma
         valid = jax.device_put(np.ones((db0.shape[0],), bool), dev)
         res = {}
         for cost in costs:
-            pb = matching.default_pair_batch(cost, h, w, c, backend=be)
+            pb = matching.default_pair_batch(split_spec(cost)[0], h, w, c * 9, backend=be)  # 9c: widest descriptor
 
             def run():
-                return matching.novelty(q, db, valid, k, cost=cost, stride=cfg.guidance.match_stride,
-                                        pair_batch=pb).block_until_ready()
+                return _novelty_of(cost, q, db, valid, k, cfg.guidance.match_stride, pb).block_until_ready()
 
             run()
             ts = []
@@ -773,7 +795,11 @@ def main(argv=None) -> dict:
                    help="override WorldModelConfig.sample_steps (DDIM steps per prediction) after loading")
     p.add_argument("--timing-repeats", type=int, default=3)
     p.add_argument("--tag", default="", help="suffix of the output file names (e.g. _offset4)")
+    p.add_argument("--costs", default=",".join(COSTS),
+                   help="rows: COST or COST+DESCRIPTOR (config.DESCRIPTORS), e.g. "
+                        "'paper,match_fraction,unmatched_far+neighbourhood'")
     args = p.parse_args(argv)
+    costs = parse_costs(args.costs)
     from tqdm.auto import tqdm
 
     towns_list = parse_towns(args.towns)
@@ -788,21 +814,21 @@ def main(argv=None) -> dict:
     for t in tqdm(towns_list, desc="towns", disable=args.quiet):
         outs.append(study_town(t, renderer, nets, cfg, route_m=args.route_m, n_per_cat=args.probes_per_category,
                                db_spacing=args.db_spacing, wm_offset=args.wm_offset, seed=args.seed,
-                               use_wm=not args.no_wm, progress=not args.quiet))
-    per_town, pooled = summarize(outs)
-    timing = time_costs(outs[0]["probe_latents"], outs[0]["db_latents"], cfg, repeats=args.timing_repeats)
-    rec = recommend(pooled, "wm" if "wm" in pooled else "vae")
-    rec_vae = recommend(pooled, "vae")
+                               use_wm=not args.no_wm, progress=not args.quiet, costs=costs))
+    per_town, pooled = summarize(outs, costs)
+    timing = time_costs(outs[0]["probe_latents"], outs[0]["db_latents"], cfg, costs, repeats=args.timing_repeats)
+    rec = recommend(pooled, "wm" if "wm" in pooled else "vae", costs)
+    rec_vae = recommend(pooled, "vae", costs)
     warning = None
     if "wm" in pooled:
-        best_wm = max(np.nan_to_num(pooled["wm"][c]["auc_revisit_vs_far"], nan=0.0) for c in COSTS)
+        best_wm = max(np.nan_to_num(pooled["wm"][c]["auc_revisit_vs_far"], nan=0.0) for c in costs)
         if best_wm < WM_SIGNAL_AUC:
             warning = (f"no cost separates revisits from far places on world-model predictions (best AUC "
                        f"{best_wm:.2f} < {WM_SIGNAL_AUC}): the predictions carry no place signal, so the "
                        f"recommendation above is not meaningful; on rendered latents the rule picks `{rec_vae}`.")
     weights = "random-init" if args.random_init else winfo
     res = {
-        "preset": args.preset, "towns": towns_list, "costs": list(COSTS),
+        "preset": args.preset, "towns": towns_list, "costs": list(costs),
         "settings": {"route_m": args.route_m, "db_spacing_m": args.db_spacing,
                      "probes_per_category": args.probes_per_category, "image_size": cfg.vae.image_size,
                      "wm_offset": args.wm_offset, "wm_sample_steps": cfg.world_model.sample_steps, "top_k": cfg.guidance.top_k(cfg.vae.latent_size ** 2),
@@ -812,7 +838,8 @@ def main(argv=None) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "pooled": pooled, "per_town": per_town, "timing": timing,
         "recommended_default": rec, "recommended_on_rendered": rec_vae, "warning": warning,
-        "current_default": GuidanceConfig().cost,
+        "current_default": GuidanceConfig().cost + ("" if GuidanceConfig().descriptor == "patch"
+                                                    else "+" + GuidanceConfig().descriptor),
         "towns_info": {o["town"]: {"db_frames": o["db_frames"], "route_m": o["route_m"], "counts": o["counts"],
                                    **o["info"]} for o in outs},
         "probes": {o["town"]: {"poses": np.round(o["probes"]["poses"], 3), "category": o["probes"]["category"],
@@ -823,7 +850,7 @@ def main(argv=None) -> dict:
     md = markdown(res)
     write_text(stem + ".md", md)
     write_json(stem + ".json", res)
-    res["plots"] = scatter(outs, COSTS, os.path.join(args.out_dir, f"curiosity_cost_{{cost}}_{args.preset}{args.tag}.png"),
+    res["plots"] = scatter(outs, costs, os.path.join(args.out_dir, f"curiosity_cost_{{cost}}_{args.preset}{args.tag}.png"),
                            title=f"({args.preset}, {', '.join(towns_list)})")
     res["paths"] = {"markdown": stem + ".md", "json": stem + ".json"}
     if not args.quiet:

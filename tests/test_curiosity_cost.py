@@ -81,7 +81,8 @@ def _shipped_vae_revisit_auc():
     renderer = ccs.Renderer(["town02"], cfg.env)
     db_lat = ccs.encode(nets["vae"], cfg, renderer("town02", db))
     pr_lat = ccs.encode(nets["vae"], cfg, renderer("town02", pr["poses"]))
-    default = GuidanceConfig().cost
+    g = GuidanceConfig()
+    default = g.cost + ("" if g.descriptor == "patch" else "+" + g.descriptor)  # a study row spec
     scores = ccs.novelty_scores(pr_lat, db_lat, cfg, costs=tuple(dict.fromkeys((default, "paper"))))
     m = {c: ccs.probe_metrics(v, pr["dist"], pr["category"]) for c, v in scores.items()}
     print(f"town02, shipped VAE: AUC revisit vs > {ccs.FAR_M:g} m: default {default!r} "
@@ -122,3 +123,18 @@ def test_study_runs_end_to_end_tiny_random_init(tmp_path):
             assert np.isfinite(res["timing"]["cpu"]["us_per_pair"][c]) and res["timing"]["cpu"]["us_per_pair"][c] > 0
     assert any(np.isfinite(res["pooled"]["vae"][c]["spearman_rho"]) for c in COSTS)
     assert "Recommended default cost" in open(res["paths"]["markdown"]).read()
+
+
+def test_cost_specs_name_a_cost_and_a_descriptor():
+    assert ccs.split_spec("paper") == ("paper", "patch")
+    assert ccs.split_spec("unmatched_far+neighbourhood") == ("unmatched_far", "neighbourhood")
+    assert ccs.parse_costs("paper, unmatched_far+position") == ("paper", "unmatched_far+position")
+    for bad in ("cheap", "paper+sift", ""):
+        with pytest.raises(ValueError):
+            ccs.parse_costs(bad)
+    rng = np.random.default_rng(0)
+    q, db = rng.normal(size=(3, 4, 4, 4)), rng.normal(size=(5, 4, 4, 4))
+    cfg = ccs.build_config("tiny")
+    s = ccs.novelty_scores(q, db, cfg, ("unmatched_far", "unmatched_far+neighbourhood"))
+    assert s["unmatched_far"].shape == s["unmatched_far+neighbourhood"].shape == (3,)
+    assert not np.allclose(s["unmatched_far"], s["unmatched_far+neighbourhood"])

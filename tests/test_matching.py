@@ -412,3 +412,40 @@ def test_prepared_database_reused_inside_jit():
         np.testing.assert_allclose(got[i], np_novelty("unmatched_far", preds[i], db, valid, 16), rtol=1e-5)
     with pytest.raises(ValueError, match="pred must be"):
         matching.novelty_prepared(preds[0, :, :4], matching.prepare_database(db, valid), 16)
+
+
+def test_patch_descriptors_against_a_loop_reference():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, 4, 5, 3)).astype(np.float32)
+    got = np.asarray(matching.patch_descriptors(jnp.asarray(x), "neighbourhood"))
+    assert got.shape == (2, 4, 5, 27)
+    for b in range(2):
+        for r in range(4):
+            for c in range(5):
+                ref = [x[b, min(max(r + dr, 0), 3), min(max(c + dc, 0), 4)] for dr in (-1, 0, 1) for dc in (-1, 0, 1)]
+                np.testing.assert_array_equal(got[b, r, c], np.concatenate(ref))
+    pos = np.asarray(matching.patch_descriptors(jnp.asarray(x), "position"))
+    assert pos.shape == (2, 4, 5, 5)
+    np.testing.assert_array_equal(pos[..., :3], x)
+    np.testing.assert_allclose(pos[1, 3, 2, 3:], matching.POSITION_WEIGHT * np.array([3 / 4, 2 / 5]), rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(matching.patch_descriptors(jnp.asarray(x), "patch")), x)
+    with pytest.raises(ValueError, match="descriptor must be one of"):
+        matching.patch_descriptors(jnp.asarray(x), "sift")
+    with pytest.raises(ValueError, match=r"\(\.\.\., h, w, c\)"):
+        matching.patch_descriptors(jnp.zeros((4, 5)), "position")
+
+
+def test_neighbourhood_descriptor_tells_a_shuffled_map_from_itself():
+    """Patch-level matching cannot see a spatial shuffle of the patches (every patch still has its
+    exact twin); the neighbourhood descriptor can: that is what it adds."""
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(8, 8, 4)).astype(np.float32)
+    perm = rng.permutation(64)
+    b = a.reshape(64, 4)[perm].reshape(8, 8, 4)
+    valid = jnp.ones((1,), bool)
+    for desc, shuffled_is_novel in (("patch", False), ("neighbourhood", True), ("position", True)):
+        d = lambda z: matching.patch_descriptors(jnp.asarray(z), desc)  # noqa: E731
+        same = float(matching.novelty(d(a)[None], d(a)[None], valid, 16, cost="unmatched_far")[0])
+        shuf = float(matching.novelty(d(b)[None], d(a)[None], valid, 16, cost="unmatched_far")[0])
+        assert same == pytest.approx(0.0, abs=1e-3)
+        assert (shuf > 0.5) == shuffled_is_novel, (desc, shuf)

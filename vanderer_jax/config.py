@@ -26,6 +26,12 @@ STRATEGIES = (
 )
 
 COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
+# What one latent patch is described by when patches are matched (matching.patch_descriptors):
+# "patch" its own c channels (the paper's per-patch descriptor, on our 4-channel latents),
+# "neighbourhood" the c channels of its 3x3 neighbourhood (9c), "position" its channels plus its
+# (row, col) position scaled to [0, POSITION_WEIGHT] (c + 2). MASt3R's descriptors come from a
+# ViT and carry context and position; our VAE latents carry neither.
+DESCRIPTORS = ("patch", "neighbourhood", "position")
 
 
 def _check(cond: bool, msg: str) -> None:
@@ -192,6 +198,7 @@ class GuidanceConfig:
     db_stride: int = 2  # insert the current latent every db_stride calls
     cost: str = "match_fraction"  # VCM cost; "paper" is the literal one
     top_k_fraction: float = 0.32  # paper: 250 of 784 patches; default round(0.32 * patches)
+    descriptor: str = "patch"  # what a patch is matched by (DESCRIPTORS); "aligned_l2" ignores it
     match_stride: int = 1  # seed grid stride of the reciprocal matching
     rollout_stride: int = 1  # waypoints per world-model step (1 = per-waypoint, H = one jump)
     rnd_steps: int = 4  # optax steps per call of the online RND predictor
@@ -206,6 +213,8 @@ class GuidanceConfig:
         _check(self.strategy in STRATEGIES,
                f"GuidanceConfig.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
         _check(self.cost in COSTS, f"GuidanceConfig.cost must be one of {COSTS}, got {self.cost!r}")
+        _check(self.descriptor in DESCRIPTORS,
+               f"GuidanceConfig.descriptor must be one of {DESCRIPTORS}, got {self.descriptor!r}")
         _positive(self, "num_candidates", "top_r", "cem_iters", "reset_period", "min_std",
                   "db_capacity", "db_stride", "top_k_fraction", "match_stride", "rollout_stride")
         _check(self.top_r <= self.num_candidates,

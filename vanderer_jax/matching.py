@@ -28,7 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from vanderer_jax.config import COSTS
+from vanderer_jax.config import COSTS, DESCRIPTORS
+
+POSITION_WEIGHT = 2.0  # "position" descriptor: (row, col) / (h, w) * this, beside unit-variance channels
 
 # Working-set budgets of one batch of (query, entry) pairs in `novelty` (their P x Q distance
 # matrices): pairs go through `lax.map` in chunks of this size, so that 32 candidates x 256
@@ -72,6 +74,31 @@ def _check_cost(cost) -> None:
 
 
 # ---------------------------------------------------------------- distances and neighbours
+def patch_descriptors(x: jax.Array, descriptor: str = "patch") -> jax.Array:
+    """Per-patch descriptors of latent maps x (..., h, w, c) for the matching (config.DESCRIPTORS).
+
+    "patch": x itself. "neighbourhood": each patch's 3x3 neighbourhood, edge-padded, as
+    (..., h, w, 9c) (row-major offsets), so that a patch is matched with its context, as a ViT's
+    descriptor would be. "position": x with the patch's (row / h, col / w) * POSITION_WEIGHT
+    appended, (..., h, w, c + 2), so that matching a patch to one far across the image costs more.
+    Pure and jittable; the costs then treat the result as any other map.
+    """
+    if descriptor not in DESCRIPTORS:
+        raise ValueError(f"descriptor must be one of {DESCRIPTORS}, got {descriptor!r}")
+    if jnp.ndim(x) < 3:
+        raise ValueError(f"x must be (..., h, w, c), got shape {jnp.shape(x)}")
+    if descriptor == "patch":
+        return x
+    h, w = x.shape[-3], x.shape[-2]
+    if descriptor == "neighbourhood":
+        pad = [(0, 0)] * (x.ndim - 3) + [(1, 1), (1, 1), (0, 0)]
+        p = jnp.pad(x, pad, mode="edge")
+        return jnp.concatenate([p[..., i:i + h, j:j + w, :] for i in range(3) for j in range(3)], axis=-1)
+    rows, cols = jnp.meshgrid(jnp.arange(h) / h, jnp.arange(w) / w, indexing="ij")
+    pos = jnp.broadcast_to(POSITION_WEIGHT * jnp.stack([rows, cols], -1).astype(x.dtype), x.shape[:-1] + (2,))
+    return jnp.concatenate([x, pos], axis=-1)
+
+
 def pairwise_sq_dists(a: jax.Array, b: jax.Array) -> jax.Array:
     """Squared Euclidean distances (..., P, Q) of (..., P, C) and (..., Q, C) in matmul form
     ||a||^2 + ||b||^2 - 2 a.b (one GEMM instead of a P x Q x C difference tensor), clamped at 0
