@@ -57,7 +57,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from vanderer_jax import matching  # noqa: E402
-from vanderer_jax.config import COSTS, DESCRIPTORS, GuidanceConfig, Preset, get_preset  # noqa: E402
+from vanderer_jax.config import COSTS, GuidanceConfig, Preset, cost_spec, get_preset, parse_cost_spec  # noqa: E402
 
 CATEGORIES = ("revisit", "turned", "other_lane", "opposite", "cross_street", "other_streets")
 LABELS = {"revisit": "same place & heading", "turned": "turned 10-20 deg", "other_lane": "other lane",
@@ -500,11 +500,8 @@ def context_poses(poses, offset: int, spacing: float, frames: int = 4) -> np.nda
 # ============================================================================ scoring and timing
 def split_spec(spec: str) -> tuple[str, str]:
     """A study row "cost" or "cost+descriptor" -> (cost, descriptor); descriptor default "patch"."""
-    cost, _, desc = spec.partition("+")
-    desc = desc or "patch"
-    if cost not in COSTS or desc not in DESCRIPTORS:
-        raise ValueError(f"cost spec {spec!r}: want COST[+DESCRIPTOR], COST in {COSTS}, DESCRIPTOR in {DESCRIPTORS}")
-    return cost, desc
+    f = parse_cost_spec(spec)
+    return f["cost"], f["descriptor"]
 
 
 def parse_costs(text: str) -> tuple[str, ...]:
@@ -838,8 +835,7 @@ def main(argv=None) -> dict:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "pooled": pooled, "per_town": per_town, "timing": timing,
         "recommended_default": rec, "recommended_on_rendered": rec_vae, "warning": warning,
-        "current_default": GuidanceConfig().cost + ("" if GuidanceConfig().descriptor == "patch"
-                                                    else "+" + GuidanceConfig().descriptor),
+        "current_default": cost_spec(GuidanceConfig()),
         "towns_info": {o["town"]: {"db_frames": o["db_frames"], "route_m": o["route_m"], "counts": o["counts"],
                                    **o["info"]} for o in outs},
         "probes": {o["town"]: {"poses": np.round(o["probes"]["poses"], 3), "category": o["probes"]["category"],
@@ -855,7 +851,7 @@ def main(argv=None) -> dict:
     res["paths"] = {"markdown": stem + ".md", "json": stem + ".json"}
     if not args.quiet:
         print(md)
-    print(f"recommended default cost: {rec} (current GuidanceConfig().cost = {GuidanceConfig().cost})")
+    print(f"recommended default cost: {rec} (current default: {cost_spec(GuidanceConfig())})")
     if warning:
         print("WARNING:", warning)
     print(f"wrote {stem}.md, {stem}.json and {len(res['plots'])} plots")

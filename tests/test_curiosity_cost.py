@@ -12,7 +12,7 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "experiments"))
 
 import curiosity_cost_study as ccs  # noqa: E402
-from vanderer_jax.config import COSTS, GuidanceConfig  # noqa: E402
+from vanderer_jax.config import COSTS, GuidanceConfig, cost_spec  # noqa: E402
 
 
 def test_roc_auc_and_spearman_match_direct_definitions():
@@ -57,11 +57,9 @@ def test_probe_geometry_of_each_category():
     np.testing.assert_allclose(np.linalg.norm(ctx[:, -1, :2] - pr["poses"][:, :2], axis=-1), 5.0, atol=1e-6)
 
 
-# Measured on the shipped cpu-preset VAE (2026-12-12): default 'match_fraction' AUC 0.76, literal
-# 'paper' 0.39. The issue's target is 0.9; no cost variant tried reached it on these 4-channel
-# latents (3x3-neighbourhood descriptors: 0.82). The floor catches regressions; the target is
-# tracked by the strict xfail below, which turns into a failure the day it is met.
-AUC_FLOOR = 0.7
+# Measured on the shipped cpu-preset VAE (2026-12-12, session 3): default
+# 'unmatched_far+neighbourhood' AUC 0.92, literal 'paper' 0.39; the per-patch 'match_fraction'
+# default of sessions 1-2 had 0.76. The floor is the issue's target.
 AUC_TARGET = 0.9
 
 
@@ -81,8 +79,7 @@ def _shipped_vae_revisit_auc():
     renderer = ccs.Renderer(["town02"], cfg.env)
     db_lat = ccs.encode(nets["vae"], cfg, renderer("town02", db))
     pr_lat = ccs.encode(nets["vae"], cfg, renderer("town02", pr["poses"]))
-    g = GuidanceConfig()
-    default = g.cost + ("" if g.descriptor == "patch" else "+" + g.descriptor)  # a study row spec
+    default = cost_spec(GuidanceConfig())  # a study row spec, e.g. "unmatched_far+neighbourhood"
     scores = ccs.novelty_scores(pr_lat, db_lat, cfg, costs=tuple(dict.fromkeys((default, "paper"))))
     m = {c: ccs.probe_metrics(v, pr["dist"], pr["category"]) for c, v in scores.items()}
     print(f"town02, shipped VAE: AUC revisit vs > {ccs.FAR_M:g} m: default {default!r} "
@@ -93,13 +90,9 @@ def _shipped_vae_revisit_auc():
 
 
 def test_shipped_vae_default_cost_separates_revisits_from_far_places():
-    """Regression: on the shipped VAE's latents of rendered town02 frames, the default cost
-    (GuidanceConfig().cost) tells same-heading revisits from places > 50 m away."""
-    assert _shipped_vae_revisit_auc() >= AUC_FLOOR
-
-
-@pytest.mark.xfail(strict=True, reason="issue target AUC >= 0.9 not yet met by the shipped VAE latents (0.76)")
-def test_shipped_vae_default_cost_meets_the_target_auc():
+    """Regression (issue #10's target): on the shipped VAE's latents of rendered town02 frames,
+    the default cost and descriptor tell same-heading revisits from places > 50 m away with
+    ROC-AUC >= 0.9."""
     assert _shipped_vae_revisit_auc() >= AUC_TARGET
 
 

@@ -34,6 +34,23 @@ COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
 DESCRIPTORS = ("patch", "neighbourhood", "position")
 
 
+def parse_cost_spec(spec: str) -> dict:
+    """A cost override "COST" or "COST+DESCRIPTOR" -> GuidanceConfig fields {"cost", "descriptor"}.
+    A bare COST means the per-patch descriptor ("patch"), so "paper" is the paper's literal cost
+    whatever the default descriptor is."""
+    cost, _, desc = str(spec).partition("+")
+    desc = desc or "patch"
+    if cost not in COSTS or desc not in DESCRIPTORS:
+        raise ValueError(f"cost spec {spec!r}: want COST or COST+DESCRIPTOR with COST in {COSTS} "
+                         f"and DESCRIPTOR in {DESCRIPTORS}")
+    return {"cost": cost, "descriptor": desc}
+
+
+def cost_spec(guidance) -> str:
+    """The inverse of parse_cost_spec for a GuidanceConfig: "unmatched_far+neighbourhood", "paper"."""
+    return guidance.cost + ("" if guidance.descriptor == "patch" else "+" + guidance.descriptor)
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)
@@ -196,9 +213,12 @@ class GuidanceConfig:
     variance_threshold: float = 0.5  # metres: skip guidance if candidates' final waypoints spread less
     db_capacity: int = 256  # ring buffer entries
     db_stride: int = 2  # insert the current latent every db_stride calls
-    cost: str = "match_fraction"  # VCM cost; "paper" is the literal one
+    # VCM cost and patch descriptor: the pair that best tells visited from unvisited places on
+    # world-model predictions (experiments/curiosity_cost_study.py, README); "paper" + "patch"
+    # is the literal cost
+    cost: str = "unmatched_far"
     top_k_fraction: float = 0.32  # paper: 250 of 784 patches; default round(0.32 * patches)
-    descriptor: str = "patch"  # what a patch is matched by (DESCRIPTORS); "aligned_l2" ignores it
+    descriptor: str = "neighbourhood"  # what a patch is matched by (DESCRIPTORS); "aligned_l2" ignores it
     match_stride: int = 1  # seed grid stride of the reciprocal matching
     rollout_stride: int = 1  # waypoints per world-model step (1 = per-waypoint, H = one jump)
     rnd_steps: int = 4  # optax steps per call of the online RND predictor

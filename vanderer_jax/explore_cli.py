@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 
-from vanderer_jax.config import STRATEGIES, get_preset
+from vanderer_jax.config import STRATEGIES, cost_spec, get_preset, parse_cost_spec
 from vanderer_jax.atomic import atomic_write_json
 from vanderer_jax.machine import machine_name
 
@@ -31,7 +31,10 @@ def add_arguments(p):
     p.add_argument("--calls", type=int, default=300, help="policy calls (20 simulation steps each)")
     p.add_argument("--seed", type=int, default=0, help="start pose and sampling seed")
     p.add_argument("--preset", default="cpu", help="paper | cpu | tiny")
-    p.add_argument("--cost", default=None, help="VCM cost override: paper | match_fraction | unmatched_far | aligned_l2")
+    p.add_argument("--cost", default=None,
+                   help="VCM cost override COST[+DESCRIPTOR]: paper | match_fraction | unmatched_far | aligned_l2, "
+                        "optionally +neighbourhood | +position (bare COST: per-patch descriptor; 'paper' is the "
+                        "literal cost; default unmatched_far+neighbourhood)")
     p.add_argument("--out", required=True, help="run folder to create")
     p.add_argument("--weights", default=None, help="folder of weights (default: the shipped ones)")
     p.add_argument("--random-init", action="store_true",
@@ -82,7 +85,7 @@ def run(args) -> int:
     cfg = get_preset(args.preset)
     g = {"strategy": method}
     if args.cost:
-        g["cost"] = args.cost
+        g.update(parse_cost_spec(args.cost))
     cfg = cfg.replace(guidance=g, env={"town": args.town})
     if args.random_init:
         params = pretrained.random_params(cfg, jax.random.key(args.seed), method)
@@ -101,7 +104,7 @@ def run(args) -> int:
     metrics.update(timing)
     metrics.update({
         "town": args.town, "method": method, "seed": args.seed, "preset": cfg.name,
-        "cost": cfg.guidance.cost, "wall_s": wall, "weights": weights_note,
+        "cost": cost_spec(cfg.guidance), "wall_s": wall, "weights": weights_note,
         "git_commit": git_commit(), "machine": machine_name(),
         # `vanderer` (cli.main) enables JAX's persistent compilation cache (VANDERER_JAX_CACHE,
         # default ~/.cache/vanderer_jax/xla): with a warm cache first_policy_call_s is a cache load

@@ -39,14 +39,14 @@ import numpy as np
 
 from vanderer_jax import distributed, explore, pretrained
 from vanderer_jax.atomic import atomic_write_json
-from vanderer_jax.config import Preset
+from vanderer_jax.config import Preset, cost_spec, parse_cost_spec
 
 
 class RunSpec(NamedTuple):
     method: str
     town: str
     seed: int
-    cost: str | None = None  # VCM cost override (None = the preset's default)
+    cost: str | None = None  # VCM cost override "COST[+DESCRIPTOR]" (None = the preset's default)
 
     @property
     def run_id(self) -> str:
@@ -268,7 +268,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
     def _setup(method, cost, town):
         g = {"strategy": method}
         if cost:
-            g["cost"] = cost
+            g.update(parse_cost_spec(cost))  # "paper" = the literal cost (per-patch descriptor)
         cfg = base_cfg.replace(guidance=g, env={"town": town})
         if random_init:
             params, hashes = pretrained.random_params(cfg, jax.random.key(0), method), "random-init"
@@ -320,7 +320,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             m = {k: float(v[i]) for k, v in metrics.items()}
             res = {
                 "run_id": spec.run_id, "method": method, "town": spec.town, "seed": spec.seed,
-                "cost": cfg.guidance.cost, "policy_calls": num_calls, "metrics": m,
+                "cost": cost_spec(cfg.guidance), "policy_calls": num_calls, "metrics": m,
                 "wall_s_group": wall, "seeds_in_group": len(group),
                 "seconds_per_call": wall / num_calls,
                 "compile_s_group": out["compile_s"], "towns_in_group": list(towns),
