@@ -156,7 +156,9 @@ def test_latent_cache_matches_reencoding(params, strategy):
     for wf, i_f, wc, i_c, window in outs:
         np.testing.assert_allclose(np.asarray(wc), np.asarray(wf), rtol=1e-4, atol=1e-4)
         np.testing.assert_array_equal(np.asarray(i_c.chosen), np.asarray(i_f.chosen))
-        np.testing.assert_allclose(np.asarray(i_c.candidates), np.asarray(i_f.candidates), rtol=1e-4, atol=1e-4)
+        # candidates (metres) come from CEM means fed by novelty values; encoding 1 vs 4 frames
+        # differs at ~1e-6 in the latents, which CEM carries into the next calls' noise means
+        np.testing.assert_allclose(np.asarray(i_c.candidates), np.asarray(i_f.candidates), rtol=1e-3, atol=2e-3)
     # the cache holds the latents of the last window, as encoding it afresh gives
     want = guidance.encode_frames(params, cfg, outs[-1][4])
     np.testing.assert_allclose(np.asarray(m_cached.context), np.asarray(want), rtol=1e-4, atol=1e-4)
