@@ -513,7 +513,10 @@ def unpack(src: str, dst: str, check: bool = True) -> list[str]:
             print(f"vae scale factor {vae_m['scale_factor']:.5f}")
     log_src = os.path.join(src, "train_log.jsonl")
     if os.path.exists(log_src):
-        tr.plot_curves(log_src, os.path.join(dst, "train_curves.png"))
+        # one plot per device run, named by the nets it trained (a later run with other
+        # --stages must not overwrite the curves of the nets it did not train)
+        trained = "_".join(n for n in ("vae", "policy", "nomad", "world_model") if n in (man.get("nets") or {}))
+        tr.plot_curves(log_src, os.path.join(dst, f"train_curves_{trained or 'none'}.png"))
     return written
 
 

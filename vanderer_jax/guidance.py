@@ -235,13 +235,15 @@ def candidate_spread(waypoints):
 
 
 def soft_novelty(cfg: Preset, final_latents, memory: Memory):
-    """A smooth stand-in of the match-fraction novelty, for gradient guidance.
+    """A smooth stand-in of the match-fraction novelty, for gradient guidance (on the
+    configured patch descriptors, as the VCM).
 
     Soft mutual nearest neighbours: P_ab (softmax over b of -d/tau) times P_ba; the soft match
     fraction is the mean over query patches of sum_j P_ab[i, j] P_ba[j, i]. Soft-min over the
     valid database entries with the same temperature.
     """
     tau = cfg.guidance.soft_temperature
+    desc = functools.partial(matching.patch_descriptors, descriptor=cfg.guidance.descriptor)
 
     def pair(q, e):
         a, b = q.reshape(-1, q.shape[-1]), e.reshape(-1, e.shape[-1])
@@ -251,7 +253,7 @@ def soft_novelty(cfg: Preset, final_latents, memory: Memory):
         p_ba = jax.nn.softmax(-d / (tau * scale), axis=0)
         return 1.0 - jnp.mean(jnp.sum(p_ab * p_ba, axis=1))
 
-    dist = jax.vmap(lambda q: jax.vmap(lambda e: pair(q, e))(memory.database))(final_latents)
+    dist = jax.vmap(lambda q: jax.vmap(lambda e: pair(q, e))(desc(memory.database)))(desc(final_latents))
     dist = jnp.where(memory.valid[None, :], dist, jnp.inf)
     # soft-min: -tau_s * logsumexp(-d / tau_s)
     t = 0.02

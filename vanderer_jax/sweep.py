@@ -168,7 +168,7 @@ def _as_json(x):
 # Guidance fields that only the visual-curiosity score reads: a run of a strategy that scores no
 # visual novelty does not go stale when they change (e.g. a new default cost).
 VCM_FIELDS = ("cost", "top_k_fraction", "match_stride", "descriptor")
-_NO_VCM = ("nomad", "random", "oracle_novelty")
+_NO_VCM = ("nomad", "random", "oracle_novelty", "rnd")
 
 
 def _config_diff(old, new, prefix="") -> list[str]:
