@@ -39,7 +39,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vanderer_jax import guidance, pretrained  # noqa: E402
-from vanderer_jax.config import get_preset  # noqa: E402
+from vanderer_jax.config import cost_spec, get_preset, parse_cost_spec  # noqa: E402
 from vanderer_jax.machine import cpu_name  # noqa: E402
 
 # Dense peaks of the cards we are lent (FLOP/s). The nets run in float32; XLA on Hopper runs
@@ -279,6 +279,8 @@ def main(argv=None):
                     help="latent cache before/after, interleaved in this process")
     ap.add_argument("--compare-rounds", type=int, default=6)
     ap.add_argument("--peak-flops", type=float, default=None, help="peak FLOP/s for the utilisation column")
+    ap.add_argument("--costs", default=None,
+                    help="comma list of COST[+DESCRIPTOR]: the preset row once per VCM cost (default: the preset's)")
     ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -311,9 +313,11 @@ def main(argv=None):
         rows.append(r)
 
     g = base.guidance
-    for b in [int(x) for x in args.batch.split(",") if x]:
-        run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
-                f"K_wm={base.world_model.sample_steps}, M={g.db_capacity})", base, b)
+    for spec in (args.costs.split(",") if args.costs else [None]):
+        cfg = base.replace(guidance=parse_cost_spec(spec)) if spec else base
+        for b in [int(x) for x in args.batch.split(",") if x]:
+            run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
+                    f"K_wm={base.world_model.sample_steps}, M={g.db_capacity}, {cost_spec(cfg.guidance)})", cfg, b)
     if args.sweep:
         for label, cfg in sweep_points(base, args.quick):
             for b in sweep_batch:
