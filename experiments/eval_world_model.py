@@ -46,16 +46,19 @@ import jax.numpy as jnp  # noqa: E402
 import curiosity_cost_study as ccs  # noqa: E402
 import eval_policy as ep  # noqa: E402
 from vanderer_jax import matching  # noqa: E402
-from vanderer_jax.config import COSTS, Preset  # noqa: E402
+from vanderer_jax.config import COSTS, Preset, cost_spec  # noqa: E402
 
 BASELINES = ("world_model", "copy_last", "mean_latent")
 
 
 # ============================================================================ (a) prediction error
 @functools.lru_cache(maxsize=None)
-def _pair_metric_fn(top_k: int, cost: str, stride: int):
+def _pair_metric_fn(top_k: int, spec: str, stride: int):
+    """Per-pair distance of a cost spec COST[+DESCRIPTOR] (config.parse_cost_spec)."""
+    cost, desc = ccs.split_spec(spec)
     f = matching.pair_cost_fn(cost)
-    return jax.jit(jax.vmap(lambda a, b: f(a, b, top_k, stride)))
+    d = (lambda x: x) if cost == "aligned_l2" else functools.partial(matching.patch_descriptors, descriptor=desc)
+    return jax.jit(jax.vmap(lambda a, b: f(d(a), d(b), top_k, stride)))
 
 
 def latent_errors(pred, real, cfg: Preset, costs=("paper",)) -> dict:
@@ -223,7 +226,8 @@ def main(argv=None) -> dict:
     key = jax.random.key(args.seed)
     F = cfg.world_model.context_frames
     kmax = max(offsets)
-    dc = cfg.guidance.cost
+    dc = cost_spec(cfg.guidance)
+    rank_costs = tuple(dict.fromkeys((*COSTS, dc)))
     err_costs = tuple(dict.fromkeys(("paper", dc)))
     lat_all = ccs.encode(nets["vae"], cfg, data.frames)
     # the data set's mean latent: of the training split when --data has one, else of the held-out frames
@@ -284,7 +288,7 @@ def main(argv=None) -> dict:
     h, w, _ = cfg.vae.latent_shape
     Fp, H = cfg.policy.context_frames, cfg.policy.horizon
     sample = jax.jit(lambda pp, ctx_, noise, k_: policy.sample_actions(pp, cfg.policy, ctx_, noise, k_))
-    rank_raw = {c: {"rho": [], "top1_hit": []} for c in COSTS}
+    rank_raw = {c: {"rho": [], "top1_hit": []} for c in rank_costs}
     rank_town, n_states = {}, 0
     for t in tqdm(present, desc="(c) ranking", disable=args.quiet):
         sel = np.flatnonzero(data.town_mask(t))
@@ -297,7 +301,7 @@ def main(argv=None) -> dict:
         n2, _, wi = ccs.load_nets(cfg, ["policy"], town=t, weights_dir=args.weights, random_init=args.random_init,
                                   seed=args.seed)
         weights[f"policy_{t}"] = wi["policy"]
-        rank_town[t] = {c: {"rho": []} for c in COSTS}
+        rank_town[t] = {c: {"rho": []} for c in rank_costs}
         for j, i in enumerate(widx):
             k = jax.random.fold_in(key, 7919 * (n_states + 1))
             k1, k2, k3 = jax.random.split(k, 3)
@@ -307,18 +311,18 @@ def main(argv=None) -> dict:
             ends = np.asarray(guidance.end_poses(jnp.asarray(sub.poses[i]), wps))
             real_final = ccs.encode(nets["vae"], cfg, renderer(t, ends))
             db, valid = drive_database(lat, sub.step, int(i), stride, cap)
-            for c in COSTS:
+            for c in rank_costs:
                 kk = cfg.guidance.top_k(h * w)
-                np_ = np.asarray(matching.novelty(jnp.asarray(pred_final), jnp.asarray(db), jnp.asarray(valid), kk,
-                                                  cost=c, stride=cfg.guidance.match_stride))
-                nr = np.asarray(matching.novelty(jnp.asarray(real_final), jnp.asarray(db), jnp.asarray(valid), kk,
-                                                 cost=c, stride=cfg.guidance.match_stride))
+                np_ = np.asarray(ccs._novelty_of(c, jnp.asarray(pred_final), jnp.asarray(db), jnp.asarray(valid), kk,
+                                                 cfg.guidance.match_stride))
+                nr = np.asarray(ccs._novelty_of(c, jnp.asarray(real_final), jnp.asarray(db), jnp.asarray(valid), kk,
+                                                cfg.guidance.match_stride))
                 rho = ccs.spearman(np_, nr)
                 rank_raw[c]["rho"].append(rho)
                 rank_raw[c]["top1_hit"].append(top_quarter_hit(np_, nr))
                 rank_town[t][c]["rho"].append(rho)
             n_states += 1
-    cost_order = [dc] + [c for c in COSTS if c != dc]
+    cost_order = [dc] + [c for c in rank_costs if c != dc]
     ranking = {"states": n_states, "costs": cost_order,
                "pooled": {c: {m: ep._stats(v) for m, v in rank_raw[c].items()} for c in cost_order},
                "per_town": {t: {c: ep._stats(v["rho"]) for c, v in tv.items()} for t, tv in rank_town.items()},
