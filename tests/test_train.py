@@ -215,7 +215,7 @@ def test_device_script_tiny_outputs_load(tmp_path):
     params, cfg, mans = pretrained.load_params(TINY, "vanderer", town="town01", weights_dir=wdir)
     assert cfg.vae.scale_factor == pytest.approx(man["nets"]["vae"]["scale_factor"])
     assert mans["policy"]["town"] == "town01"
-    assert os.path.exists(os.path.join(wdir, "train_curves.png"))
+    assert os.path.exists(os.path.join(wdir, "train_curves_vae_policy_world_model.png"))  # named by the nets trained
 
 
 def test_exact_step_counts_with_partial_chunks(tmp_path):
