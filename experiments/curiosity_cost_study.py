@@ -513,7 +513,8 @@ def parse_costs(text: str) -> tuple[str, ...]:
     return specs
 
 
-def _novelty_of(spec: str, q, db, valid, k: int, stride: int, pair_batch=None):
+def novelty_of_spec(spec: str, q, db, valid, k: int, stride: int, pair_batch=None):
+    """`matching.novelty` of a cost spec COST[+DESCRIPTOR]: descriptors applied to both sides."""
     cost, desc = split_spec(spec)
     d = (lambda x: x) if cost == "aligned_l2" else (lambda x: matching.patch_descriptors(x, desc))
     return matching.novelty(d(q), d(db), valid, k, cost=cost, stride=stride, pair_batch=pair_batch)
@@ -526,7 +527,7 @@ def novelty_scores(queries, database, cfg: Preset, costs=COSTS) -> dict:
     h, w, _ = db.shape[1:]
     valid = jnp.ones((db.shape[0],), bool)
     k = cfg.guidance.top_k(h * w)
-    return {c: np.asarray(_novelty_of(c, q, db, valid, k, cfg.guidance.match_stride)) for c in costs}
+    return {c: np.asarray(novelty_of_spec(c, q, db, valid, k, cfg.guidance.match_stride)) for c in costs}
 
 
 def time_costs(queries, database, cfg: Preset, costs=COSTS, repeats: int = 3, max_queries: int = 32,
@@ -549,7 +550,7 @@ def time_costs(queries, database, cfg: Preset, costs=COSTS, repeats: int = 3, ma
             pb = matching.default_pair_batch(split_spec(cost)[0], h, w, c * 9, backend=be)  # 9c: widest descriptor
 
             def run():
-                return _novelty_of(cost, q, db, valid, k, cfg.guidance.match_stride, pb).block_until_ready()
+                return novelty_of_spec(cost, q, db, valid, k, cfg.guidance.match_stride, pb).block_until_ready()
 
             run()
             ts = []

@@ -313,9 +313,9 @@ def main(argv=None) -> dict:
             db, valid = drive_database(lat, sub.step, int(i), stride, cap)
             for c in rank_costs:
                 kk = cfg.guidance.top_k(h * w)
-                np_ = np.asarray(ccs._novelty_of(c, jnp.asarray(pred_final), jnp.asarray(db), jnp.asarray(valid), kk,
+                np_ = np.asarray(ccs.novelty_of_spec(c, jnp.asarray(pred_final), jnp.asarray(db), jnp.asarray(valid), kk,
                                                  cfg.guidance.match_stride))
-                nr = np.asarray(ccs._novelty_of(c, jnp.asarray(real_final), jnp.asarray(db), jnp.asarray(valid), kk,
+                nr = np.asarray(ccs.novelty_of_spec(c, jnp.asarray(real_final), jnp.asarray(db), jnp.asarray(valid), kk,
                                                 cfg.guidance.match_stride))
                 rho = ccs.spearman(np_, nr)
                 rank_raw[c]["rho"].append(rho)
