@@ -516,8 +516,8 @@ def parse_costs(text: str) -> tuple[str, ...]:
 def novelty_of_spec(spec: str, q, db, valid, k: int, stride: int, pair_batch=None):
     """`matching.novelty` of a cost spec COST[+DESCRIPTOR]: descriptors applied to both sides."""
     cost, desc = split_spec(spec)
-    d = (lambda x: x) if cost == "aligned_l2" else (lambda x: matching.patch_descriptors(x, desc))
-    return matching.novelty(d(q), d(db), valid, k, cost=cost, stride=stride, pair_batch=pair_batch)
+    q, db = (matching.descriptors_for_cost(x, cost, desc) for x in (q, db))
+    return matching.novelty(q, db, valid, k, cost=cost, stride=stride, pair_batch=pair_batch)
 
 
 def novelty_scores(queries, database, cfg: Preset, costs=COSTS) -> dict:

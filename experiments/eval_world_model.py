@@ -57,7 +57,7 @@ def _pair_metric_fn(top_k: int, spec: str, stride: int):
     """Per-pair distance of a cost spec COST[+DESCRIPTOR] (config.parse_cost_spec)."""
     cost, desc = ccs.split_spec(spec)
     f = matching.pair_cost_fn(cost)
-    d = (lambda x: x) if cost == "aligned_l2" else functools.partial(matching.patch_descriptors, descriptor=desc)
+    d = functools.partial(matching.descriptors_for_cost, cost=cost, descriptor=desc)
     return jax.jit(jax.vmap(lambda a, b: f(d(a), d(b), top_k, stride)))
 
 

@@ -223,8 +223,7 @@ def score_novelty(cfg: Preset, final_latents, memory: Memory, cost: str | None =
     g = cfg.guidance
     h, w, _ = cfg.vae.latent_shape
     cost = cost or ("aligned_l2" if g.strategy == "no_frm" else g.cost)
-    # aligned_l2 compares patches in place: the descriptor would only add constants or blur
-    desc = (lambda x: x) if cost == "aligned_l2" else functools.partial(matching.patch_descriptors, descriptor=g.descriptor)
+    desc = functools.partial(matching.descriptors_for_cost, cost=cost, descriptor=g.descriptor)
     return matching.novelty(desc(final_latents), desc(memory.database), memory.valid, g.top_k(h * w),
                             cost=cost, stride=g.match_stride)
 

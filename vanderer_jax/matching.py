@@ -99,6 +99,12 @@ def patch_descriptors(x: jax.Array, descriptor: str = "patch") -> jax.Array:
     return jnp.concatenate([x, pos], axis=-1)
 
 
+def descriptors_for_cost(x: jax.Array, cost: str, descriptor: str) -> jax.Array:
+    """`patch_descriptors(x, descriptor)` for a matching cost; "aligned_l2" compares patches in
+    place, where a descriptor would only add constants or blur, so it gets x itself."""
+    return x if cost == "aligned_l2" else patch_descriptors(x, descriptor)
+
+
 def pairwise_sq_dists(a: jax.Array, b: jax.Array) -> jax.Array:
     """Squared Euclidean distances (..., P, Q) of (..., P, C) and (..., Q, C) in matmul form
     ||a||^2 + ||b||^2 - 2 a.b (one GEMM instead of a P x Q x C difference tensor), clamped at 0
