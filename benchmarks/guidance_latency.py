@@ -26,6 +26,7 @@ the rows and the breakdown.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import socket
@@ -194,7 +195,7 @@ def compare_cache(params, cfg, batch: int, rounds: int, per_round: int):
     return res
 
 
-def breakdown(params, cfg, repeats: int):
+def breakdown(params, cfg, repeats: int, wm_dtypes=()):
     """Each part of one guided step as its own jitted function."""
     g = cfg.guidance
     key = jax.random.key(0)
@@ -226,6 +227,10 @@ def breakdown(params, cfg, repeats: int):
         f"dp_sampling (N={n}, K={cfg.policy.num_diffusion_steps})": (dp, (params, c_t, noise, chain)),
         f"world_model_rollout (N={n}, stride={g.rollout_stride}, steps={cfg.world_model.sample_steps})":
             (wm, (params, latents, wps, key)),
+        **{f"world_model_rollout ({dt})": (jax.jit(functools.partial(
+            lambda c, p, z, w, k: guidance.imagine_final_latents(p, c, z, w, k),
+            cfg.replace(world_model={"compute_dtype": dt}))), (params, latents, wps, key))
+           for dt in wm_dtypes if dt != cfg.world_model.compute_dtype},
         f"vcm_matching (N={n} x M={g.db_capacity}, {g.cost})": (vcm, (finals, mem)),
         "cem_update": (upd, (mem.cem, noise, scores)),
     }
@@ -235,6 +240,72 @@ def breakdown(params, cfg, repeats: int):
         out[name] = {"median_s": med, "p90_s": p90}
         print(f"  {name:62s} {med * 1e3:9.2f} ms  (p90 {p90 * 1e3:.2f})", flush=True)
     return out
+
+
+def _ranks(x):
+    return np.argsort(np.argsort(x, kind="stable"), kind="stable").astype(np.float64)
+
+
+def spearman(a, b) -> float:
+    """Spearman rho of two score vectors (finite entries only)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ok = np.isfinite(a) & np.isfinite(b)
+    ra, rb = _ranks(a[ok]), _ranks(b[ok])
+    if ok.sum() < 3 or ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def dtype_ranking_agreement(town: str, calls: int, every: int, seed: int = 0):
+    """Does a bfloat16 world model rank the candidates as the float32 one does? Shipped cpu-preset
+    weights, one float32 VANDERER drive in `town`; every `every` calls the same N policy candidates
+    are rolled out by both world models (same keys) and scored by the preset's VCM cost against the
+    same memory. Returns per-state Spearman rho, whether the top pick agrees, the float32 rank of
+    bf16's pick, and the relative L2 difference of the imagined final latents."""
+    from vanderer_jax import policy
+    from vanderer_jax.env import make_env
+
+    cfg = get_preset("cpu").replace(guidance={"strategy": "vanderer"})
+    params, cfg, _ = pretrained.load_params(cfg, "vanderer", town)
+    bf = cfg.replace(world_model={"compute_dtype": "bfloat16"})
+    env = make_env(town, cfg.env)
+    step = guidance.make_guided_step(cfg)
+    reset, env_step = jax.jit(env.reset), jax.jit(env.step)
+    n = cfg.guidance.num_candidates
+
+    @jax.jit
+    def candidates(params, frames, memory, key):
+        z = guidance.context_latents(params, cfg, frames, memory)[0]
+        k1, k2 = jax.random.split(key)
+        chain = jax.random.normal(k1, (cfg.policy.num_diffusion_steps, n, cfg.policy.horizon, 2))
+        noise = jax.random.normal(k2, (n, cfg.policy.action_dim))
+        c_t = policy.encode_context(params.policy, cfg.policy, z)
+        return z, guidance.noise_to_waypoints(params, cfg, c_t, noise, chain)
+
+    def scorer(c):
+        return jax.jit(lambda p, z, w, k, m: (lambda f: (f, guidance.score_novelty(c, f, m)))(
+            guidance.imagine_final_latents(p, c, z, w, k)))
+
+    score32, score16 = scorer(cfg), scorer(bf)
+    key = jax.random.key(seed)
+    state = reset(jax.random.fold_in(key, 0))
+    memory = guidance.init_memory(params, cfg)
+    rows = []
+    for i in range(calls):
+        if i >= every and i % every == 0:
+            k = jax.random.fold_in(key, 10_000 + i)
+            z, wps = candidates(params, state.obs["rgb"], memory, k)
+            f32, s32 = score32(params, z, wps, k, memory)
+            f16, s16 = score16(params, z, wps, k, memory)
+            s32, s16 = np.asarray(s32), np.asarray(s16)
+            pick16 = int(np.argmax(s16))
+            rows.append({"call": i, "spearman": spearman(s32, s16),
+                         "top1_agree": bool(pick16 == int(np.argmax(s32))),
+                         "f32_rank_of_bf16_pick": int(_ranks(-s32)[pick16]),  # 0 = float32's best
+                         "latent_rel_l2": float(jnp.linalg.norm(f16 - f32) / jnp.linalg.norm(f32))})
+        wp, memory, _ = step(params, state.obs["rgb"], memory, jax.random.fold_in(key, i + 1))
+        state = env_step(state, wp)
+    return rows
 
 
 def sweep_points(base, quick: bool):
@@ -281,6 +352,12 @@ def main(argv=None):
     ap.add_argument("--peak-flops", type=float, default=None, help="peak FLOP/s for the utilisation column")
     ap.add_argument("--costs", default=None,
                     help="comma list of COST[+DESCRIPTOR]: the preset row once per VCM cost (default: the preset's)")
+    ap.add_argument("--compare-dtype", action="store_true",
+                    help="the preset row with the world model in float32 and in bfloat16, plus the "
+                         "novelty-ranking agreement of the two on shipped cpu-preset weights")
+    ap.add_argument("--rank-town", default="town01")
+    ap.add_argument("--rank-calls", type=int, default=41, help="length of the drive of --compare-dtype")
+    ap.add_argument("--rank-every", type=int, default=5, help="compare the rankings every this many calls")
     ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -313,11 +390,26 @@ def main(argv=None):
         rows.append(r)
 
     g = base.guidance
+    dtypes = ("float32", "bfloat16") if args.compare_dtype else (base.world_model.compute_dtype,)
     for spec in (args.costs.split(",") if args.costs else [None]):
-        cfg = base.replace(guidance=parse_cost_spec(spec)) if spec else base
-        for b in [int(x) for x in args.batch.split(",") if x]:
-            run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
-                    f"K_wm={base.world_model.sample_steps}, M={g.db_capacity}, {cost_spec(cfg.guidance)})", cfg, b)
+        for dt in dtypes:
+            cfg = base.replace(guidance=parse_cost_spec(spec)) if spec else base
+            cfg = cfg.replace(world_model={"compute_dtype": dt})
+            for b in [int(x) for x in args.batch.split(",") if x]:
+                run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
+                        f"K_wm={base.world_model.sample_steps}, M={g.db_capacity}, {cost_spec(cfg.guidance)}, "
+                        f"wm {dt})", cfg, b)
+    ranking = None
+    if args.compare_dtype:
+        ranking = dtype_ranking_agreement(args.rank_town, args.rank_calls, args.rank_every)
+        for r in ranking:
+            print(f"  bf16 vs f32 world model, {args.rank_town} call {r['call']:3d}: Spearman {r['spearman']:.3f}  "
+                  f"top-1 agree {r['top1_agree']}  f32 rank of bf16 pick {r['f32_rank_of_bf16_pick']}  "
+                  f"latent rel L2 {r['latent_rel_l2']:.4f}", flush=True)
+        rho = [r["spearman"] for r in ranking if np.isfinite(r["spearman"])]
+        print(f"bf16 vs f32 ranking over {len(ranking)} states: median Spearman "
+              f"{np.median(rho) if rho else float('nan'):.3f}, top-1 agreement "
+              f"{np.mean([r['top1_agree'] for r in ranking]):.2f}", flush=True)
     if args.sweep:
         for label, cfg in sweep_points(base, args.quick):
             for b in sweep_batch:
@@ -333,15 +425,18 @@ def main(argv=None):
     parts = None
     if args.breakdown:
         print("breakdown (each part jitted on its own):")
-        parts = breakdown(params, base, args.repeats)
+        parts = breakdown(params, base, args.repeats, dtypes)
     tag = f"_{args.tag}" if args.tag else ""
     out = args.out or os.path.join(os.path.dirname(__file__), "results",
                                    f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
+    if os.path.isdir(out):  # --out may name a folder (e.g. the device's $OUT)
+        out = os.path.join(out, f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
     with open(out, "w") as f:
         json.dump({"device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
                    "peak_flops": peak, "peak_note": peak_note, "frames": args.frames,
-                   "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts},
+                   "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts,
+                   "dtype_ranking": ranking},
                   f, indent=2)
     print(f"wrote {out}")
 

@@ -18,7 +18,7 @@ no training run used, or the held-out split of a data folder given by --data):
     python experiments/eval_policy.py --preset tiny --random-init --towns town02 \
         --drives-per-town 1 --drive-calls 20 --pf-calls-per-start 0      # smoke test
 
-Outputs: experiments/results/eval_policy_<preset>.md and .json (--out-dir), vae_recon.png
+Outputs: experiments/results/eval_policy/eval_policy_<preset>.md and .json (--out-dir), vae_recon.png
 (--img-dir, default docs/img).
 """
 
@@ -383,7 +383,7 @@ def markdown(res: dict) -> str:
         lines.append(f"| {t} | {v['n']} | {f(v['mean'])} | {f(v['median'])} |")
     a = res["vae"]["all"]
     lines += [f"| all | {a['n']} | {f(a['mean'])} | {f(a['median'])} |", "",
-              f"Originals (top) and reconstructions (bottom): `{res['paths'].get('recon_png', '')}`", "",
+              f"Originals (top) and reconstructions (bottom): `{_rel(res['paths'].get('recon_png', ''))}`", "",
               f"## Policies: min-over-{st['samples']}-samples final-waypoint error (m) and collisions", "",
               f"Final waypoint = {st['horizon']} policy calls (~{st['horizon'] * st['spacing_m']:.0f} m) ahead. "
               f"PF = 100 x collision onsets / policy calls, policy driving alone (one random sample per call), "
@@ -404,6 +404,12 @@ def markdown(res: dict) -> str:
     if res["weights"] == "random-init":
         lines += ["", "*Random-init nets: a smoke test of the pipeline, not a result.*"]
     return "\n".join(lines) + "\n"
+
+
+def _rel(path: str) -> str:
+    """A path relative to the repository root when it is inside it (tables are committed)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.relpath(path, root) if path and os.path.abspath(path).startswith(root + os.sep) else path
 
 
 def add_data_args(p: argparse.ArgumentParser) -> None:
@@ -429,6 +435,8 @@ def main(argv=None) -> dict:
     p.add_argument("--pf-starts", type=int, default=3, help="start poses per town for the collision rate")
     p.add_argument("--pf-calls-per-start", type=int, default=100, help="policy calls per start (0: skip)")
     p.add_argument("--methods", default="ours,nomad", help="policies to evaluate: ours, nomad")
+    # the committed results live in their own folder (README links it)
+    p.set_defaults(out_dir=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "eval_policy"))
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if not methods or any(m not in STRATEGY for m in methods):

@@ -22,7 +22,7 @@ poses, or the held-out split of --data):
     python experiments/eval_world_model.py --preset tiny --random-init --towns town02 \
         --drives-per-town 1 --drive-calls 24                               # smoke test
 
-Outputs: experiments/results/eval_world_model_<preset>.md and .json (--out-dir),
+Outputs: experiments/results/eval_world_model/eval_world_model_<preset>.md and .json (--out-dir),
 wm_predictions.png (--img-dir, default docs/img).
 """
 
@@ -203,6 +203,8 @@ def main(argv=None) -> dict:
     p.add_argument("--mean-frames", type=int, default=2000, help="frames for the mean-latent baseline")
     p.add_argument("--wm-sample-steps", type=int, default=None,
                    help="override WorldModelConfig.sample_steps (DDIM steps per prediction) after loading")
+    # the committed results live in their own folder (README links it)
+    p.set_defaults(out_dir=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "eval_world_model"))
     args = p.parse_args(argv)
     from tqdm.auto import tqdm
 

@@ -148,3 +148,26 @@ def test_rollout_differentiable_wrt_waypoints(params, context):
 
     gw = jit_fast_compile(jax.grad(final))(w)
     assert gw.shape == w.shape and bool(jnp.all(jnp.isfinite(gw)))
+
+
+def test_bfloat16_rollout_close_to_float32(params, context):
+    """compute_dtype='bfloat16' keeps float32 params and outputs, and stays near the float32
+    rollout (bf16 has an 8-bit mantissa: ~1e-2 relative per matmul, not compounding)."""
+    import dataclasses
+
+    bf = dataclasses.replace(CFG, compute_dtype="bfloat16")
+    w = _waypoints(jax.random.key(9))
+    k = jax.random.key(10)
+    ref = _rollout(params, CFG, context, w, k, rollout_stride=2)
+    low = _rollout(params, bf, context, w, k, rollout_stride=2)
+    assert low.dtype == jnp.float32 and low.shape == ref.shape
+    assert not np.array_equal(np.asarray(low), np.asarray(ref))  # bf16 really ran
+    rel = float(jnp.linalg.norm(low - ref) / jnp.linalg.norm(ref))
+    assert rel < 0.05, rel
+
+
+def test_compute_dtype_validated():
+    import dataclasses
+
+    with pytest.raises(ValueError, match="compute_dtype"):
+        dataclasses.replace(CFG, compute_dtype="float16")

@@ -167,7 +167,7 @@ class WorldModelConfig:
     """CDiT navigation world model over VAE latents."""
 
     # may differ from the config the weights were trained with (checked by weight loading)
-    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sample_steps",)
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sample_steps", "compute_dtype")
 
     context_frames: int = 4
     patch_size: int = 2
@@ -187,6 +187,10 @@ class WorldModelConfig:
     # normalisation of the action fed to the embedding: metres / action_scale, yaw in radians
     action_scale: float = 5.0
     frequency_embed_dim: int = 256  # sinusoidal size of the t / offset / action embeddings (DiT's 256)
+    # matmul dtype of the CDiT at inference: "bfloat16" runs the Dense and attention matmuls on the
+    # GPU's bf16 tensor cores (parameters, residual stream, LayerNorm and softmax stay float32);
+    # benchmarks/guidance_latency.py --compare-dtype measures its speed and novelty-ranking agreement
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         _positive(self, "context_frames", "patch_size", "width", "depth", "heads", "max_offset",
@@ -195,6 +199,8 @@ class WorldModelConfig:
                f"WorldModelConfig.width={self.width} must be divisible by heads={self.heads}")
         _check(self.sample_steps <= self.num_train_timesteps,
                "WorldModelConfig.sample_steps must be <= num_train_timesteps")
+        _check(self.compute_dtype in ("float32", "bfloat16"),
+               f"WorldModelConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         _check(self.prediction_type in ("epsilon", "sample", "v_prediction"),
                "WorldModelConfig.prediction_type must be 'epsilon', 'sample' or 'v_prediction', "
                f"got {self.prediction_type!r}")

@@ -21,9 +21,16 @@ linear projection). Hence the keys/values of each context frame depend only on t
 computed once per frame (`frame_kv`), assembled into a window (`window_kv`, cheap: adds the slot
 vectors), and reused across all denoising steps, all candidates sharing the context, and, in an
 autoregressive rollout, across the steps in which the frame stays in the window.
+
+Mixed precision (`dtype`, e.g. bfloat16 for the GPU's tensor cores): parameters stay float32, every
+Dense and attention matmul runs in `dtype`, the residual stream, LayerNorm statistics and the
+softmax stay float32 (float32 + bfloat16 promotes to float32), and the output is cast back to the
+input's dtype. `dtype=None` is plain float32.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import jax.numpy as jnp
 import flax.linen as nn
@@ -60,13 +67,14 @@ class CDiT(nn.Module):
     heads: int
     mlp_ratio: float = 4.0
     freq_dim: int = 256
+    dtype: Any = None  # matmul dtype (None: float32); see the module docstring
 
     def setup(self):
         h, w, c = self.latent_shape
         p = self.patch_size
         self.num_tokens = (h // p) * (w // p)
         W = self.width
-        self.patch_embed = nn.Dense(W, kernel_init=_xavier, name="patch_embed")
+        self.patch_embed = nn.Dense(W, kernel_init=_xavier, dtype=self.dtype, name="patch_embed")
         self.pos_embed = self.param("pos_embed", nn.initializers.normal(0.02), (self.num_tokens, W))
         self.t_embed = TimestepEmbedder(W, self.freq_dim, name="t_embed")
         self.rel_t_embed = TimestepEmbedder(W, self.freq_dim, name="rel_t_embed")
@@ -76,12 +84,14 @@ class CDiT(nn.Module):
         self.act_yaw = TimestepEmbedder(W - 2 * d1, self.freq_dim, name="act_yaw")
         self.ctx_norm = nn.LayerNorm(1e-6, use_bias=False, use_scale=False, name="ctx_norm")
         # per block: context key/value projections and the slot vectors
-        self.ctx_kv = [nn.Dense(2 * W, kernel_init=_xavier, name=f"block{i}_ctx_kv") for i in range(self.depth)]
+        self.ctx_kv = [nn.Dense(2 * W, kernel_init=_xavier, dtype=self.dtype, name=f"block{i}_ctx_kv")
+                       for i in range(self.depth)]
         self.slot_kv = self.param("slot_kv", nn.initializers.normal(0.02), (self.depth, 2, self.frames, W))
-        self.blocks = [CDiTBlock(W, self.heads, self.mlp_ratio, name=f"block{i}") for i in range(self.depth)]
+        self.blocks = [CDiTBlock(W, self.heads, self.mlp_ratio, dtype=self.dtype, name=f"block{i}")
+                       for i in range(self.depth)]
         self.final_mod = nn.Dense(2 * W, kernel_init=_zeros, name="final_mod")
         self.final_norm = nn.LayerNorm(1e-6, use_bias=False, use_scale=False, name="final_norm")
-        self.final_linear = nn.Dense(p * p * c, kernel_init=_zeros, name="final_linear")
+        self.final_linear = nn.Dense(p * p * c, kernel_init=_zeros, dtype=self.dtype, name="final_linear")
 
     def _tokens(self, latents):
         return self.patch_embed(patchify(latents, self.patch_size)) + self.pos_embed
@@ -97,7 +107,8 @@ class CDiT(nn.Module):
         """Per-frame kv (..., F, depth, 2, L, W) -> window kv (..., depth, 2, F*L, W) with slot vectors."""
         fkv = fkv + jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # slot (F, depth, 2, 1, W)
         fkv = jnp.moveaxis(fkv, -5, -3)  # (..., depth, 2, F, L, W)
-        return fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1])
+        # stored in the matmul dtype: it is only ever an attention operand
+        return fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1]).astype(self.dtype or fkv.dtype)
 
     def encode_context(self, context):
         """context latents (..., F, h, w, c) -> window kv (..., depth, 2, F*L, W)."""
@@ -117,7 +128,7 @@ class CDiT(nn.Module):
             x = blk(x, cvec, kv[..., i, 0, :, :], kv[..., i, 1, :, :])
         shift, scale = jnp.split(self.final_mod(cvec), 2, axis=-1)
         x = self.final_linear(_modulate(self.final_norm(x), shift, scale))
-        return unpatchify(x, self.patch_size, h, w, c)
+        return unpatchify(x, self.patch_size, h, w, c).astype(x_t.dtype)
 
     def __call__(self, x_t, t, context, action, offset):
         return self.denoise(x_t, t, self.encode_context(context), action, offset)
@@ -127,27 +138,36 @@ class CDiTBlock(nn.Module):
     width: int
     heads: int
     mlp_ratio: float
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x, c_silu, k, v):
         W = self.width
-        mods = nn.Dense(9 * W, kernel_init=_zeros, name="adaln")(c_silu)
+        dense = lambda n, name, init=_xavier: nn.Dense(n, kernel_init=init, dtype=self.dtype, name=name)  # noqa: E731
+        mods = dense(9 * W, "adaln", _zeros)(c_silu)
         sh1, sc1, g1, sh2, sc2, g2, sh3, sc3, g3 = jnp.split(mods, 9, axis=-1)
         ln = lambda name: nn.LayerNorm(1e-6, use_bias=False, use_scale=False, name=name)  # noqa: E731
         h = _modulate(ln("norm1")(x), sh1, sc1)
-        q_, k_, v_ = jnp.split(nn.Dense(3 * W, kernel_init=_xavier, name="qkv")(h), 3, axis=-1)
-        x = x + g1[..., None, :] * nn.Dense(W, kernel_init=_xavier, name="attn_out")(attend(q_, k_, v_, self.heads))
+        q_, k_, v_ = jnp.split(dense(3 * W, "qkv")(h), 3, axis=-1)
+        x = x + g1[..., None, :] * dense(W, "attn_out")(attend(q_, k_, v_, self.heads))
         h = _modulate(ln("norm2")(x), sh2, sc2)
-        q = nn.Dense(W, kernel_init=_xavier, name="cross_q")(h)
-        x = x + g2[..., None, :] * nn.Dense(W, kernel_init=_xavier, name="cross_out")(attend(q, k, v, self.heads))
+        q = dense(W, "cross_q")(h)
+        x = x + g2[..., None, :] * dense(W, "cross_out")(attend(q, k, v, self.heads))
         h = _modulate(ln("norm3")(x), sh3, sc3)
         hid = int(round(self.mlp_ratio * W))
-        h = nn.Dense(hid, kernel_init=_xavier, name="mlp0")(h)
-        h = nn.Dense(W, kernel_init=_xavier, name="mlp1")(gelu_tanh(h))
+        h = dense(hid, "mlp0")(h)
+        h = dense(W, "mlp1")(gelu_tanh(h))
         return x + g3[..., None, :] * h
 
 
 def cdit_from_config(cfg, latent_shape) -> CDiT:
     return CDiT(latent_shape=tuple(int(s) for s in latent_shape), frames=cfg.context_frames,
                 patch_size=cfg.patch_size, width=cfg.width, depth=cfg.depth, heads=cfg.heads,
-                mlp_ratio=cfg.mlp_ratio, freq_dim=getattr(cfg, "frequency_embed_dim", 256))
+                mlp_ratio=cfg.mlp_ratio, freq_dim=getattr(cfg, "frequency_embed_dim", 256),
+                dtype=compute_dtype(cfg))
+
+
+def compute_dtype(cfg):
+    """The CDiT's matmul dtype from `WorldModelConfig.compute_dtype` (None for float32)."""
+    name = getattr(cfg, "compute_dtype", "float32")
+    return None if name == "float32" else jnp.dtype(name)

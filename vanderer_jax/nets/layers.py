@@ -101,10 +101,11 @@ def attend(q, k, v, heads: int, mask=None):
     qh = q.reshape(*lead, lq, heads, hd)
     kh = k.reshape(*k.shape[:-2], lk, heads, hd)
     vh = v.reshape(*v.shape[:-2], lk, heads, hd)
-    logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh) / math.sqrt(hd)
+    # softmax in float32 even when q/k/v are bfloat16 (mixed precision); a no-op for float32
+    logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh).astype(jnp.float32) / math.sqrt(hd)
     if mask is not None:
         logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
-    w = jax.nn.softmax(logits, axis=-1)
+    w = jax.nn.softmax(logits, axis=-1).astype(vh.dtype)
     out = jnp.einsum("...hqk,...khd->...qhd", w, vh)
     return out.reshape(*lead, lq, width)
 
