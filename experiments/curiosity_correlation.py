@@ -45,6 +45,8 @@ if __name__ == "__main__":
     from vanderer_jax import explore, pretrained
     from vanderer_jax.config import get_preset
     from vanderer_jax.env import make_env
+    from tqdm.auto import tqdm
+
     from vanderer_jax.sweep import seed_keys
 
     lines = ["| town | Spearman rho (VCM novelty vs geometric novelty) | pairs |", "|---|---|---|"]
@@ -57,9 +59,10 @@ if __name__ == "__main__":
             params, cfg, _ = pretrained.load_params(cfg, "vanderer", town=town, weights_dir=args.weights)
         env = make_env(town, cfg.env)
         vcm, geo = [], []
-        for seed in [int(s) for s in args.seeds.split(",")]:
+        # one jitted function per town (built outside the seed loop, so it compiles once)
+        fn = jax.jit(lambda prm, a, b: explore.run_episode(prm, cfg, env, b, args.calls or CALLS[town], reset_key=a))
+        for seed in tqdm([int(s) for s in args.seeds.split(",")], desc=f"curiosity_correlation {town}", unit="seed"):
             rk, pk = seed_keys(seed)
-            fn = jax.jit(lambda prm, a, b: explore.run_episode(prm, cfg, env, b, args.calls or CALLS[town], reset_key=a))
             _, _, trace = fn(params, rk, pk)
             g = geometric_novelty(trace, trace.start_pose)
             n = np.asarray(trace.novelty)

@@ -10,6 +10,8 @@ run is its own JSON in the runs folder; a rerun skips finished runs (`--force` r
 from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
 import os
 
+import numpy as np
+
 METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None), ("vanderer", "paper")]
 ORACLES = [("oracle_wm", None), ("oracle_novelty", None)]
 
@@ -26,6 +28,29 @@ def table(results, methods, towns):
             cells.append(fmt(mean_std([r["metrics"]["area_m2"] for r in rs])))
             cells.append(fmt(mean_std([r["metrics"]["apl_m"] for r in rs]), 2))
         lines.append(f"| {label(m, c)} | {fmt(mean_std(pf), 3)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def paired_table(results, methods, towns, ref=("random", None)):
+    """Area of each row minus the reference row's (NoMaD*) in the SAME (town, seed): the runs
+    share start poses, so the pairing removes most of the between-start variance that the
+    per-town std above carries. Mean and standard error over the pairs, and wins."""
+    refs = {(t, r["seed"]): r["metrics"]["area_m2"] for t in towns for r in group(results, *ref, t)}
+    lines = [f"Paired against {label(*ref)} (same town and start pose):", "",
+             "| Method | pairs | mean area difference (m^2) | s.e. | relative | wins |", "|---|---|---|---|---|---|"]
+    base = np.mean(list(refs.values())) if refs else float("nan")
+    for m, c in methods:
+        if (m, c) == ref:
+            continue
+        d = [r["metrics"]["area_m2"] - refs[(t, r["seed"])] for t in towns for r in group(results, m, c, t)
+             if (t, r["seed"]) in refs]
+        if not d:
+            lines.append(f"| {label(m, c)} | 0 | not run | | | |")
+            continue
+        d = np.asarray(d)
+        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+        lines.append(f"| {label(m, c)} | {len(d)} | {d.mean():+.0f} | {se:.0f} | {100 * d.mean() / base:+.1f} % "
+                     f"| {int((d > 0).sum())}/{len(d)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -46,4 +71,5 @@ if __name__ == "__main__":
         args.report_only = True
     res = sweep(args, methods)
     towns = args.towns.split(",")
-    write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"), table(res, methods, towns))
+    write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"),
+               table(res, methods, towns) + "\n" + paired_table(res, methods, towns))
