@@ -302,17 +302,23 @@ class Preset:
 
 
 def _paper() -> Preset:
+    # The paper's sizes (N = 32, L = 2, per-waypoint rollout). Untrained: no shipped weights.
+    # Guided step on one H100 (benchmarks/guidance_latency.py, session 4): 115 ms median (90.8 ms
+    # with world_model={"compute_dtype": "bfloat16"}), 16 environments 1.1 s (0.68 s); on the
+    # 2-core CPU 27.6 s.
     return Preset(name="paper")
 
 
 def _cpu() -> Preset:
-    # Small nets and fewer candidates so that one guided step is real-time on a 2-core CPU.
+    # Small nets and fewer candidates so that one guided step is real-time on a 2-core CPU:
+    # 372 ms median there (idle-ish, load 3-5), ~1.0 s under load 4.3; the shipped weights are
+    # this preset's, and Table I (README) was run with it.
     return Preset(
         name="cpu",
         policy=PolicyConfig(width=128, depth=4, heads=4, down_dims=(32, 64, 128), time_embed_dim=128),
         nomad=NoMaDConfig(width_mult=0.5, depth_mult=0.5, encoding_size=128, depth=2,
                           down_dims=(32, 64, 128), time_embed_dim=128),
-        # trained on the 2-core CPU (no GPU time was left for it): small enough to train in ~25 min
+        # small enough to train in ~25 min on the CPU; the shipped one was trained on an H100
         world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3),
         guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=1, rollout_stride=4,
                                 db_capacity=128),
