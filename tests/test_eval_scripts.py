@@ -101,3 +101,33 @@ def test_drive_database_and_top_quarter():
     assert db[:2, 0, 0, 0].tolist() == [6.0, 8.0]
     assert eval_world_model.top_quarter_hit([0.1, 0.9, 0.2, 0.3], [0.0, 1.0, 0.5, 0.2]) == 1.0
     assert eval_world_model.top_quarter_hit([0.9, 0.1, 0.2, 0.3], [0.0, 1.0, 0.5, 0.2]) == 0.0
+
+
+def test_table1_paired_table_against_numpy():
+    """Paired differences use the SAME (town, seed) of the reference row; unpaired runs are skipped."""
+    import table1
+    from vanderer_jax.sweep import RunSpec
+
+    rng = np.random.default_rng(0)
+    towns = ("town01", "town02")
+    res, ref_area, van_area = [], {}, {}
+    for t in towns:
+        for seed in range(3):
+            ref_area[(t, seed)] = float(rng.uniform(1000, 2000))
+            van_area[(t, seed)] = float(rng.uniform(1000, 2000))
+            for m, area in (("random", ref_area), ("vanderer", van_area)):
+                res.append({"run_id": RunSpec(m, t, seed, None).run_id, "seed": seed,
+                            "metrics": {"area_m2": area[(t, seed)]}})
+    # an extra vanderer run with no reference partner must be left out
+    res.append({"run_id": RunSpec("vanderer", "town01", 7, None).run_id, "seed": 7,
+                "metrics": {"area_m2": 5000.0}})
+    out = table1.paired_table(res, [("random", None), ("vanderer", None), ("rnd", None)], towns)
+    d = np.array([van_area[k] - ref_area[k] for k in ref_area])
+    row = next(line for line in out.splitlines() if line.startswith("| VANDERER |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "6"
+    assert cells[2] == f"{d.mean():+.0f}"
+    assert cells[3] == f"{d.std(ddof=1) / np.sqrt(6):.0f}"
+    assert cells[5] == f"{int((d > 0).sum())}/6"
+    assert "| DP-RND | 0 | not run |" in out
+    assert "| NoMaD* |" not in out  # the reference row itself is not listed
