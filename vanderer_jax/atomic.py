@@ -8,6 +8,10 @@ import os
 import tempfile
 from typing import Any, Callable
 
+# read once (os.umask can only be read by setting it, which is not thread-safe)
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
 
 def atomic_write(path, write_fn: Callable) -> None:
     """Call `write_fn(binary_file)` on a temp file beside `path`, then move it into place."""
@@ -16,6 +20,8 @@ def atomic_write(path, write_fn: Callable) -> None:
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=d)
     try:
+        # mkstemp creates 0600; give the file the mode a plain open() would (0666 & ~umask)
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             write_fn(f)
             f.flush()
