@@ -107,3 +107,30 @@ def write_text(path: str, text: str) -> None:
         f.write(text)
     print(text)
     print(f"wrote {path}")
+
+
+def step_latency(cfg, repeats: int = 5) -> float:
+    """Median seconds of one jitted guided step of `cfg`'s strategy, single environment, after a
+    warm-up call (compile apart). Random nets of the preset's sizes (latency does not depend on
+    the weights), a database marked full (the worst case for matching)."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from vanderer_jax import guidance, pretrained
+
+    params = pretrained.random_params(cfg, jax.random.key(0), cfg.guidance.strategy)
+    fn = guidance.make_guided_step(cfg)
+    s = cfg.vae.image_size
+    frames = jnp.zeros((cfg.policy.context_frames, s, s, 3), jnp.uint8)
+    mem = guidance.init_memory(params, cfg)
+    mem = mem._replace(valid=jnp.ones_like(mem.valid))
+    jax.block_until_ready(fn(params, frames, mem, jax.random.key(0)))
+    ts = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(params, frames, mem, jax.random.key(i)))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+

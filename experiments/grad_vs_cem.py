@@ -6,30 +6,8 @@ on the same towns and seeds and reports Area / APL and s per call.
 """
 
 import os
-import time
 
-import jax
-import jax.numpy as jnp
-
-from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
-
-
-def step_latency(cfg, repeats=5):
-    from vanderer_jax import guidance, pretrained
-
-    params = pretrained.random_params(cfg, jax.random.key(0), cfg.guidance.strategy)
-    fn = guidance.make_guided_step(cfg)
-    s = cfg.vae.image_size
-    frames = jnp.zeros((cfg.policy.context_frames, s, s, 3), jnp.uint8)
-    mem = guidance.init_memory(params, cfg)
-    mem = mem._replace(valid=jnp.ones_like(mem.valid))
-    jax.block_until_ready(fn(params, frames, mem, jax.random.key(0)))
-    ts = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(params, frames, mem, jax.random.key(i)))
-        ts.append(time.perf_counter() - t0)
-    return sorted(ts)[len(ts) // 2]
+from _common import HERE, fmt, group, label, mean_std, parser, step_latency, sweep, write_text
 
 
 if __name__ == "__main__":
