@@ -73,3 +73,16 @@ def test_stale_reason_reads_the_fields_that_matter():
     old = _result("vanderer", cfg)
     del old["config"]["guidance"]["cost"]
     assert sweep.stale_reason(old, cur, "w", 5) is None
+
+
+def test_stale_reason_ignores_fields_of_other_strategies():
+    """grad_steps is read by gradient guidance only: changing it reruns `grad`, not `vanderer`."""
+    van = CFG.replace(guidance={"strategy": "vanderer"})
+    grad = CFG.replace(guidance={"strategy": "grad"})
+    more = {"grad_steps": CFG.guidance.grad_steps + 3}
+    assert sweep.stale_reason(_result("vanderer", van), sweep.config_dict(van.replace(guidance=more)), "w", 5) is None
+    assert "guidance.grad_steps" in sweep.stale_reason(
+        _result("grad", grad), sweep.config_dict(grad.replace(guidance=more)), "w", 5)
+    # a field every strategy reads still counts
+    assert "guidance.top_r" in sweep.stale_reason(
+        _result("vanderer", van), sweep.config_dict(van.replace(guidance={"top_r": 1})), "w", 5)

@@ -169,6 +169,13 @@ def _as_json(x):
 # visual novelty does not go stale when they change (e.g. a new default cost).
 VCM_FIELDS = ("cost", "top_k_fraction", "match_stride", "descriptor")
 _NO_VCM = ("nomad", "random", "oracle_novelty", "rnd")
+# guidance fields that only one strategy reads (guidance.py): a change in them leaves the other
+# strategies' runs as they were (e.g. grad_vs_cem's matched grad_steps must not rerun VANDERER)
+STRATEGY_ONLY_FIELDS = {
+    "rnd_steps": ("rnd",), "rnd_lr": ("rnd",),
+    "grad_steps": ("grad",), "grad_lr": ("grad",), "soft_temperature": ("grad",),
+    "nomad_samples": ("nomad",), "visited_capacity": ("oracle_novelty",),
+}
 
 
 def _config_diff(old, new, prefix="") -> list[str]:
@@ -195,8 +202,11 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | N
     if result.get("policy_calls") != num_calls:
         return f"policy_calls {result.get('policy_calls')} != {num_calls}"
     diff = _config_diff(_as_json(result.get("config") or {}), _as_json(config))
-    if result.get("method") in _NO_VCM:
+    method = result.get("method")
+    if method in _NO_VCM:
         diff = [k for k in diff if k not in {f"guidance.{f}" for f in VCM_FIELDS}]
+    diff = [k for k in diff if not (k.startswith("guidance.") and method not in
+                                    STRATEGY_ONLY_FIELDS.get(k[len("guidance."):], (method,)))]
     return f"config differs in {diff}" if diff else None
 
 
