@@ -1,10 +1,18 @@
 """Do visual and geometric curiosity correlate? (the paper claims so; we measure it)
 
-Along VANDERER runs, for every policy call and every candidate plan: the VCM novelty the guided
-step gave it, and its geometric novelty = distance from the candidate's end point (its last
-waypoint placed in the world at the car's pose when it was proposed) to the nearest position the
-car had visited before that call. Spearman rho per town, pooled over seeds and calls; calls whose
-database was empty (+inf novelty) are left out.
+Along VANDERER runs, at every policy call: the VCM novelty the guided step gave each candidate
+plan, and its geometric novelty = distance from the candidate's end point (its last waypoint placed
+in the world with the car's true pose when it was proposed) to the nearest position the car had
+visited before that call. Three Spearman correlations per town, pooled over seeds:
+
+  executed        one pair per call: the executed candidate (the issue's measure); calls where
+                  guidance was skipped (variance gate) or the database was empty are left out
+  all candidates  every (call, candidate) pair, pooled
+  within a call   the mean over calls of the rho among that call's N candidates (does the cost
+                  rank the candidates of one step as geometry does?)
+
+The raw arrays go to results/curiosity_correlation_<preset>/<town>_s<seed>.npz, so other
+statistics need no rerun.
 """
 
 import os
@@ -49,7 +57,9 @@ if __name__ == "__main__":
 
     from vanderer_jax.sweep import seed_keys
 
-    lines = ["| town | Spearman rho (VCM novelty vs geometric novelty) | pairs |", "|---|---|---|"]
+    raw_dir = os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}")
+    lines = ["Spearman rho of VCM novelty vs geometric novelty (pairs in brackets)", "",
+             "| town | executed candidate | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):
         cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", **({"cost": args.cost} if args.cost else {})},
                                               env={"town": town})
@@ -58,18 +68,32 @@ if __name__ == "__main__":
         else:
             params, cfg, _ = pretrained.load_params(cfg, "vanderer", town=town, weights_dir=args.weights)
         env = make_env(town, cfg.env)
-        vcm, geo = [], []
+        execd, pooled, within = ([], []), ([], []), []
         # one jitted function per town (built outside the seed loop, so it compiles once)
         fn = jax.jit(lambda prm, a, b: explore.run_episode(prm, cfg, env, b, args.calls or CALLS[town], reset_key=a))
         for seed in tqdm([int(s) for s in args.seeds.split(",")], desc=f"curiosity_correlation {town}", unit="seed"):
             rk, pk = seed_keys(seed)
             _, _, trace = fn(params, rk, pk)
-            g = geometric_novelty(trace, trace.start_pose)
+            g = geometric_novelty(trace, trace.start_pose)  # (calls, N)
             n = np.asarray(trace.novelty)
+            chosen, guided = np.asarray(trace.chosen), np.asarray(trace.guided)
+            os.makedirs(raw_dir, exist_ok=True)
+            np.savez(os.path.join(raw_dir, f"{town}_s{seed}.npz"), vcm_novelty=n, geometric_novelty=g,
+                     chosen=chosen, guided=guided)
             ok = np.isfinite(n)
-            vcm.append(n[ok])
-            geo.append(g[ok])
-        vcm, geo = np.concatenate(vcm), np.concatenate(geo)
-        rho = spearman(vcm, geo) if len(vcm) > 2 else float("nan")
-        lines.append(f"| {town} | {rho:+.3f} | {len(vcm)} |")
+            pooled[0].append(n[ok])
+            pooled[1].append(g[ok])
+            rows = np.arange(len(n))
+            ex = guided & np.isfinite(n[rows, chosen])
+            execd[0].append(n[rows, chosen][ex])
+            execd[1].append(g[rows, chosen][ex])
+            for i in range(len(n)):
+                if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0:
+                    within.append(spearman(n[i][ok[i]], g[i][ok[i]]))
+        cells = []
+        for a, b in (execd, pooled):
+            a, b = np.concatenate(a), np.concatenate(b)
+            cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
+        cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
+        lines.append(f"| {town} | " + " | ".join(cells) + " |")
     write_text(os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}.md"), "\n".join(lines) + "\n")
