@@ -20,8 +20,11 @@ if __name__ == "__main__":
     methods = METHODS + ([("oracle_wm", None), ("oracle_novelty", None)] if args.oracles else [])
     res = sweep(args, methods)
     towns = args.towns.split(",")
-    fig, axes = plt.subplots(1, len(towns), figsize=(4 * len(towns), 3.4), squeeze=False)
-    for ax, t in zip(axes[0], towns):
+    # row 0: APL (the paper's Fig. 6); row 1: explored area, where the methods separate more visibly
+    fig, axes = plt.subplots(2, len(towns), figsize=(4 * len(towns), 6.4), squeeze=False)
+    for j, t in enumerate(towns):
+        ax, ax_area = axes[0][j], axes[1][j]
+        lo, hi = np.inf, -np.inf
         for m, c in methods:
             rs = group(res, m, c, t)
             if not rs:
@@ -31,13 +34,23 @@ if __name__ == "__main__":
             apl = area / np.maximum(length, 1e-6)
             sub = rs[0]["config"]["env"]["substeps"]
             steps = (np.arange(apl.shape[1]) + 1) * sub
-            mu, sd = apl.mean(0), apl.std(0)
-            ax.plot(steps, mu, label=label(m, c))
-            ax.fill_between(steps, mu - sd, mu + sd, alpha=0.2)
+            for a_, y in ((ax, apl), (ax_area, area)):
+                mu, sd = y.mean(0), y.std(0)
+                a_.plot(steps, mu, label=label(m, c))
+                a_.fill_between(steps, mu - sd, mu + sd, alpha=0.15)
+            # the first calls' APL is huge (the first view's area over a few metres driven):
+            # scale the axis to the rest
+            tail = apl[:, max(1, apl.shape[1] // 10):]
+            lo, hi = min(lo, float((tail.mean(0) - tail.std(0)).min())), max(hi, float((tail.mean(0) + tail.std(0)).max()))
+        if np.isfinite(lo):
+            pad = 0.1 * (hi - lo + 1e-6)
+            ax.set_ylim(lo - pad, hi + pad)
         ax.set_title(t)
-        ax.set_xlabel("simulation steps")
         ax.set_ylabel("APL (m)")
-    axes[0][0].legend(fontsize=8)
+        ax_area.set_xlabel("simulation steps")
+        ax_area.set_ylabel("area (m²)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"APL and area vs simulation steps ({args.preset} preset, mean ± std over seeds)")
     fig.tight_layout()
     out = os.path.join(HERE, "results", f"apl_vs_steps_{args.preset}.png")
     fig.savefig(out, dpi=110)
