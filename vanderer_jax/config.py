@@ -311,8 +311,8 @@ def _paper() -> Preset:
 
 def _cpu() -> Preset:
     # Small nets and fewer candidates so that one guided step is real-time on a 2-core CPU:
-    # 372 ms median there (idle-ish, load 3-5), ~1.0 s under load 4.3; the shipped weights are
-    # this preset's, and Table I (README) was run with it.
+    # 479 ms median there with the default cost (session 4, load 0.4-1.5), ~1.0 s under load 4;
+    # the shipped weights are this preset's, and Table I (README) was run with it.
     return Preset(
         name="cpu",
         policy=PolicyConfig(width=128, depth=4, heads=4, down_dims=(32, 64, 128), time_embed_dim=128),
