@@ -195,7 +195,27 @@ def compare_cache(params, cfg, batch: int, rounds: int, per_round: int):
     return res
 
 
-def breakdown(params, cfg, repeats: int, wm_dtypes=()):
+WM_VARIANT_TOKENS = {"f32": ("compute_dtype", "float32"), "bf16": ("compute_dtype", "bfloat16"),
+                     "unroll": ("unroll", True)}
+
+
+def parse_wm_variant(spec: str) -> dict:
+    """'bf16+unroll' -> {"compute_dtype": "bfloat16", "unroll": True} (world-model overrides)."""
+    out = {"compute_dtype": "float32", "unroll": False}
+    for tok in spec.split("+"):
+        if tok not in WM_VARIANT_TOKENS:
+            raise SystemExit(f"--wm-variants: unknown token {tok!r} in {spec!r}; "
+                             f"join tokens of {sorted(WM_VARIANT_TOKENS)} with '+'")
+        k, v = WM_VARIANT_TOKENS[tok]
+        out[k] = v
+    return out
+
+
+def wm_variant_name(wm_cfg) -> str:
+    return ("bf16" if wm_cfg.compute_dtype == "bfloat16" else "f32") + ("+unroll" if wm_cfg.unroll else "")
+
+
+def breakdown(params, cfg, repeats: int, wm_variants=()):
     """Each part of one guided step as its own jitted function."""
     g = cfg.guidance
     key = jax.random.key(0)
@@ -227,10 +247,10 @@ def breakdown(params, cfg, repeats: int, wm_dtypes=()):
         f"dp_sampling (N={n}, K={cfg.policy.num_diffusion_steps})": (dp, (params, c_t, noise, chain)),
         f"world_model_rollout (N={n}, stride={g.rollout_stride}, steps={cfg.world_model.sample_steps})":
             (wm, (params, latents, wps, key)),
-        **{f"world_model_rollout ({dt})": (jax.jit(functools.partial(
+        **{f"world_model_rollout ({v})": (jax.jit(functools.partial(
             lambda c, p, z, w, k: guidance.imagine_final_latents(p, c, z, w, k),
-            cfg.replace(world_model={"compute_dtype": dt}))), (params, latents, wps, key))
-           for dt in wm_dtypes if dt != cfg.world_model.compute_dtype},
+            cfg.replace(world_model=parse_wm_variant(v)))), (params, latents, wps, key))
+           for v in wm_variants if v != wm_variant_name(cfg.world_model)},
         f"vcm_matching (N={n} x M={g.db_capacity}, {g.cost})": (vcm, (finals, mem)),
         "cem_update": (upd, (mem.cem, noise, scores)),
     }
@@ -355,6 +375,10 @@ def main(argv=None):
     ap.add_argument("--compare-dtype", action="store_true",
                     help="the preset row with the world model in float32 and in bfloat16, plus the "
                          "novelty-ranking agreement of the two on shipped cpu-preset weights")
+    ap.add_argument("--wm-variants", default=None,
+                    help="comma list of world-model variants for the preset row, each tokens of "
+                         "f32|bf16|unroll joined by '+' (e.g. f32,bf16,bf16+unroll); "
+                         "--compare-dtype alone means f32,bf16")
     ap.add_argument("--rank-town", default="town01")
     ap.add_argument("--rank-calls", type=int, default=41, help="length of the drive of --compare-dtype")
     ap.add_argument("--rank-every", type=int, default=5, help="compare the rankings every this many calls")
@@ -390,15 +414,25 @@ def main(argv=None):
         rows.append(r)
 
     g = base.guidance
-    dtypes = ("float32", "bfloat16") if args.compare_dtype else (base.world_model.compute_dtype,)
+    if args.wm_variants:
+        variants = [v for v in args.wm_variants.split(",") if v]
+    elif args.compare_dtype:
+        variants = ["f32", "bf16"]
+    else:
+        variants = [wm_variant_name(base.world_model)]
+    for v in variants:
+        parse_wm_variant(v)  # bad tokens fail before any compile
+    env_flags = os.environ.get("XLA_FLAGS", "")
+    if env_flags:
+        print(f"XLA_FLAGS: {env_flags}")
     for spec in (args.costs.split(",") if args.costs else [None]):
-        for dt in dtypes:
+        for v in variants:
             cfg = base.replace(guidance=parse_cost_spec(spec)) if spec else base
-            cfg = cfg.replace(world_model={"compute_dtype": dt})
+            cfg = cfg.replace(world_model=parse_wm_variant(v))
             for b in [int(x) for x in args.batch.split(",") if x]:
                 run_row(f"as preset (N={g.num_candidates}, L={g.cem_iters}, s={g.rollout_stride}, "
                         f"K_wm={base.world_model.sample_steps}, M={g.db_capacity}, {cost_spec(cfg.guidance)}, "
-                        f"wm {dt})", cfg, b)
+                        f"wm {v})", cfg, b)
     ranking = None
     if args.compare_dtype:
         ranking = dtype_ranking_agreement(args.rank_town, args.rank_calls, args.rank_every)
@@ -425,7 +459,7 @@ def main(argv=None):
     parts = None
     if args.breakdown:
         print("breakdown (each part jitted on its own):")
-        parts = breakdown(params, base, args.repeats, dtypes)
+        parts = breakdown(params, base, args.repeats, variants)
     tag = f"_{args.tag}" if args.tag else ""
     out = args.out or os.path.join(os.path.dirname(__file__), "results",
                                    f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
@@ -435,7 +469,7 @@ def main(argv=None):
     with open(out, "w") as f:
         json.dump({"device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
                    "peak_flops": peak, "peak_note": peak_note, "frames": args.frames,
-                   "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts,
+                   "xla_flags": env_flags, "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts,
                    "dtype_ranking": ranking},
                   f, indent=2)
     print(f"wrote {out}")

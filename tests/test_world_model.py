@@ -171,3 +171,19 @@ def test_compute_dtype_validated():
 
     with pytest.raises(ValueError, match="compute_dtype"):
         dataclasses.replace(CFG, compute_dtype="float16")
+
+
+def test_unrolled_rollout_equals_scanned(params, context):
+    """unroll=True is a trace-time rewrite of the same scans: the same latents (up to XLA's
+    float re-association across fused iterations)."""
+    import dataclasses
+
+    un = dataclasses.replace(CFG, unroll=True)
+    w = _waypoints(jax.random.key(11))
+    k = jax.random.key(12)
+    ref = _rollout(params, CFG, context, w, k, rollout_stride=2)
+    got = _rollout(params, un, context, w, k, rollout_stride=2)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="unroll"):
+        dataclasses.replace(CFG, unroll=1)

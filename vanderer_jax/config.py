@@ -167,7 +167,7 @@ class WorldModelConfig:
     """CDiT navigation world model over VAE latents."""
 
     # may differ from the config the weights were trained with (checked by weight loading)
-    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sample_steps", "compute_dtype")
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sample_steps", "compute_dtype", "unroll")
 
     context_frames: int = 4
     patch_size: int = 2
@@ -191,8 +191,13 @@ class WorldModelConfig:
     # GPU's bf16 tensor cores (parameters, residual stream, LayerNorm and softmax stay float32);
     # benchmarks/guidance_latency.py --compare-dtype measures its speed and novelty-ranking agreement
     compute_dtype: str = "float32"
+    # unroll the rollout's scans (world-model steps x DDIM steps) at trace time: on a GPU a scan is
+    # an XLA while loop whose trip check syncs with the host every iteration and whose body kernels
+    # launch one by one; unrolled, XLA sees one straight-line graph. Longer compile; same values.
+    unroll: bool = False
 
     def __post_init__(self):
+        _check(isinstance(self.unroll, bool), f"WorldModelConfig.unroll must be a bool, got {self.unroll!r}")
         _positive(self, "context_frames", "patch_size", "width", "depth", "heads", "max_offset",
                   "num_train_timesteps", "sample_steps", "action_scale", "frequency_embed_dim")
         _check(self.width % self.heads == 0,

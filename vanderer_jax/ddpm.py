@@ -240,11 +240,12 @@ def ddim_timesteps(num_train_timesteps: int, num_steps: int, spacing: str = "tra
 
 def ddim_sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax.Array], x_T: jax.Array,
                 num_steps: int, clip_sample: bool = False, spacing: str = "trailing",
-                prediction_type: str = "epsilon") -> jax.Array:
+                prediction_type: str = "epsilon", unroll: bool = False) -> jax.Array:
     """Deterministic DDIM (eta = 0) over `ddim_timesteps(...)` as one `lax.scan`; the last step
     goes to alpha_bar_prev = 1, i.e. returns the x0 prediction. `eps_fn(x, t)` returns the model
     output of `prediction_type` (despite its name). With clipping, the model's eps is still used
-    for the direction term (diffusers' `use_clipped_model_output=False`)."""
+    for the direction term (diffusers' `use_clipped_model_output=False`). `unroll=True` unrolls the
+    scan at trace time (same values; fewer loop round trips on a GPU, longer compile)."""
     _check_prediction_type(prediction_type)
     ts = ddim_timesteps(schedule.num_train_timesteps, num_steps, spacing)
     ab = schedule.alphas_cumprod
@@ -257,5 +258,5 @@ def ddim_sample(schedule: Schedule, eps_fn: Callable[[jax.Array, jax.Array], jax
             x0 = jnp.clip(x0, -1.0, 1.0)
         return jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps, None
 
-    x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), ab_prev))
+    x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(ts), ab_prev), unroll=bool(unroll))
     return x0

@@ -341,8 +341,8 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             }
             if keep_trace:
                 res["trace"] = {
-                    "area_m2": trace.area_m2[i].tolist(),
-                    "path_length_m": trace.path_length_m[i].tolist(),
+                    "area_m2": np.round(trace.area_m2[i].astype(np.float64), 2).tolist(),
+                    "path_length_m": np.round(trace.path_length_m[i].astype(np.float64), 3).tolist(),
                     "positions": np.round(trace.positions[i].reshape(-1, 2), 2).tolist(),
                     "start_pose": trace.start_pose[i].tolist(),
                     "guided": trace.guided[i].astype(int).tolist(),
@@ -350,7 +350,8 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                 }
             done[spec.run_id] = res
             if writer:  # one process writes in a multi-process job
-                atomic_write_json(result_path(out_dir, spec), res, sort_keys=False)
+                # compact: a run's trace is ~6k numbers; one per line tripled the files' size
+                atomic_write_json(result_path(out_dir, spec), res, indent=None, sort_keys=False)
             bar.update(1)
     bar.close()
     out_list = []

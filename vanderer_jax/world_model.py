@@ -108,7 +108,7 @@ def _sample_from_kv(params, cfg, model, kv, action_norm, offset, key, latent_sha
 
     x_T = jax.random.normal(key, latent_shape, jnp.float32)
     return ddpm.ddim_sample(sched, eps_fn, x_T, cfg.sample_steps, clip_sample=False,
-                            prediction_type=cfg.prediction_type)
+                            prediction_type=cfg.prediction_type, unroll=cfg.unroll)
 
 
 def predict(params, cfg: WorldModelConfig, context_latents, action, offset, key):
@@ -202,5 +202,5 @@ def rollout(params, cfg: WorldModelConfig, context_latents, waypoints, key, roll
         new = model.apply(params, pred, method=CDiT.frame_kv)
         return jnp.concatenate([fkv[1:], new[None]], axis=0), pred
 
-    _, preds = jax.lax.scan(body, fkv0, (actions, keys))
+    _, preds = jax.lax.scan(body, fkv0, (actions, keys), unroll=bool(cfg.unroll))
     return preds
