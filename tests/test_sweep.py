@@ -75,6 +75,16 @@ def test_stale_reason_reads_the_fields_that_matter():
     assert sweep.stale_reason(old, cur, "w", 5) is None
 
 
+def test_stale_reason_ignores_execution_only_fields():
+    """world_model.unroll changes how the rollout is computed, not its values: no rerun."""
+    cfg = CFG.replace(guidance={"strategy": "vanderer"})
+    unrolled = sweep.config_dict(cfg.replace(world_model={"unroll": not cfg.world_model.unroll}))
+    assert sweep.stale_reason(_result("vanderer", cfg), unrolled, "w", 5) is None
+    # while a world-model field that changes the predictions does rerun it
+    steps = sweep.config_dict(cfg.replace(world_model={"sample_steps": cfg.world_model.sample_steps + 1}))
+    assert "world_model.sample_steps" in sweep.stale_reason(_result("vanderer", cfg), steps, "w", 5)
+
+
 def test_stale_reason_ignores_fields_of_other_strategies():
     """grad_steps is read by gradient guidance only: changing it reruns `grad`, not `vanderer`."""
     van = CFG.replace(guidance={"strategy": "vanderer"})

@@ -138,16 +138,24 @@ def test_wm_loss_finite_and_differentiable(params):
         wm.wm_loss(params, CFG, ctx, act, off[:2], tgt, ks[3])
 
 
-def test_rollout_differentiable_wrt_waypoints(params, context):
+@pytest.mark.parametrize("unroll", [False, True])
+def test_rollout_differentiable_wrt_waypoints(params, context, unroll):
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, unroll=unroll)
     ks = jax.random.split(jax.random.key(10), 5)
     # gradient of the final latent w.r.t. the waypoints (gradient guidance), with a zero segment
     w = _waypoints(ks[4]).at[3].set(0.0).at[2].set(0.0)
 
     def final(w):
-        return jnp.sum(wm.rollout(params, CFG, context, w, ks[4], rollout_stride=H)[-1] ** 2)
+        return jnp.sum(wm.rollout(params, cfg, context, w, ks[4], rollout_stride=H)[-1] ** 2)
 
     gw = jit_fast_compile(jax.grad(final))(w)
     assert gw.shape == w.shape and bool(jnp.all(jnp.isfinite(gw)))
+    if unroll:  # the same gradient as the scanned rollout's
+        ref = jit_fast_compile(jax.grad(lambda w: jnp.sum(
+            wm.rollout(params, CFG, context, w, ks[4], rollout_stride=H)[-1] ** 2)))(w)
+        np.testing.assert_allclose(np.asarray(gw), np.asarray(ref), rtol=1e-3, atol=1e-5)
 
 
 def test_bfloat16_rollout_close_to_float32(params, context):
@@ -173,17 +181,23 @@ def test_compute_dtype_validated():
         dataclasses.replace(CFG, compute_dtype="float16")
 
 
-def test_unrolled_rollout_equals_scanned(params, context):
-    """unroll=True is a trace-time rewrite of the same scans: the same latents (up to XLA's
-    float re-association across fused iterations)."""
+@pytest.mark.parametrize("stride", [1, 2])
+def test_unrolled_rollout_equals_scanned(params, context, stride):
+    """unroll=True (trace-time loop, real context frames' keys/values kept apart from the
+    predicted ones, one joint softmax) computes the scanned rollout's latents, for every
+    candidate of a vmap, up to float re-association. Stride 1 runs more steps than there are
+    context frames, so the window ends up holding predictions only."""
     import dataclasses
 
+    assert H > CFG.context_frames  # stride 1 slides the last real frame out
     un = dataclasses.replace(CFG, unroll=True)
-    w = _waypoints(jax.random.key(11))
-    k = jax.random.key(12)
-    ref = _rollout(params, CFG, context, w, k, rollout_stride=2)
-    got = _rollout(params, un, context, w, k, rollout_stride=2)
-    assert got.shape == ref.shape
+    ws = jax.vmap(_waypoints)(jax.random.split(jax.random.key(11), 3))
+    ks = jax.random.split(jax.random.key(12), 3)
+    roll = lambda c: jax.jit(jax.vmap(  # noqa: E731
+        lambda w, k: wm.rollout(params, c, context, w, k, rollout_stride=stride)))
+    ref = roll(CFG)(ws, ks)
+    got = roll(un)(ws, ks)
+    assert got.shape == ref.shape == (3, H // stride) + LS
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="unroll"):
         dataclasses.replace(CFG, unroll=1)

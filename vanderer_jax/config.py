@@ -191,9 +191,11 @@ class WorldModelConfig:
     # GPU's bf16 tensor cores (parameters, residual stream, LayerNorm and softmax stay float32);
     # benchmarks/guidance_latency.py --compare-dtype measures its speed and novelty-ranking agreement
     compute_dtype: str = "float32"
-    # unroll the rollout's scans (world-model steps x DDIM steps) at trace time: on a GPU a scan is
-    # an XLA while loop whose trip check syncs with the host every iteration and whose body kernels
-    # launch one by one; unrolled, XLA sees one straight-line graph. Longer compile; same values.
+    # unroll the rollout's loops (world-model steps x DDIM steps) at trace time, keeping the real
+    # context frames' keys/values (shared by every candidate) apart from the predicted ones, so
+    # their cross-attention is one matmul over all candidates (cpu preset: rollout 596 -> 456 ms
+    # on the 2-core CPU); on a GPU it also removes the while loops' per-iteration host round trip.
+    # Same values up to float re-association; compiles a few seconds longer.
     unroll: bool = False
 
     def __post_init__(self):
@@ -316,7 +318,8 @@ def _paper() -> Preset:
 
 def _cpu() -> Preset:
     # Small nets and fewer candidates so that one guided step is real-time on a 2-core CPU:
-    # 479 ms median there with the default cost (session 4, load 0.4-1.5), ~1.0 s under load 4;
+    # 479 ms median there with the default cost (session 4, load 0.4-1.5), ~1.0 s under load 4,
+    # 1.15-1.23 s on session 5's slower VM (everything 2.4x slower, benchmarks/NOTES.md);
     # the shipped weights are this preset's, and Table I (README) was run with it.
     return Preset(
         name="cpu",
@@ -324,7 +327,7 @@ def _cpu() -> Preset:
         nomad=NoMaDConfig(width_mult=0.5, depth_mult=0.5, encoding_size=128, depth=2,
                           down_dims=(32, 64, 128), time_embed_dim=128),
         # small enough to train in ~25 min on the CPU; the shipped one was trained on an H100
-        world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3),
+        world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3, unroll=True),
         guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=1, rollout_stride=4,
                                 db_capacity=128),
     )

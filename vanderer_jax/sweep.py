@@ -178,6 +178,11 @@ STRATEGY_ONLY_FIELDS = {
 }
 
 
+# fields that change how a run is computed, not what: equal results up to float re-association
+# (tests/test_world_model.py), so a change in them leaves finished runs as they were
+EXECUTION_ONLY_FIELDS = ("world_model.unroll",)
+
+
 def _config_diff(old, new, prefix="") -> list[str]:
     """Dotted keys where the stored config differs from the current one. Keys the stored one
     lacks are skipped: an option added later, at its default, leaves old runs as they were."""
@@ -201,7 +206,8 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | N
         return f"weights {result.get('weights')} != {weights}"
     if result.get("policy_calls") != num_calls:
         return f"policy_calls {result.get('policy_calls')} != {num_calls}"
-    diff = _config_diff(_as_json(result.get("config") or {}), _as_json(config))
+    diff = [k for k in _config_diff(_as_json(result.get("config") or {}), _as_json(config))
+            if k not in EXECUTION_ONLY_FIELDS]
     method = result.get("method")
     if method in _NO_VCM:
         diff = [k for k in diff if k not in {f"guidance.{f}" for f in VCM_FIELDS}]

@@ -195,6 +195,9 @@ def rollout(params, cfg: WorldModelConfig, context_latents, waypoints, key, roll
     keys = jax.random.split(key, n)
     fkv0 = model.apply(params, jnp.asarray(context_latents, jnp.float32), method=CDiT.frame_kv)
 
+    if cfg.unroll:
+        return _rollout_unrolled(params, cfg, model, fkv0, actions, keys, rollout_stride, latent_shape)
+
     def body(fkv, inp):
         a, k = inp
         kv = model.apply(params, fkv, method=CDiT.window_kv)
@@ -202,5 +205,29 @@ def rollout(params, cfg: WorldModelConfig, context_latents, waypoints, key, roll
         new = model.apply(params, pred, method=CDiT.frame_kv)
         return jnp.concatenate([fkv[1:], new[None]], axis=0), pred
 
-    _, preds = jax.lax.scan(body, fkv0, (actions, keys), unroll=bool(cfg.unroll))
+    _, preds = jax.lax.scan(body, fkv0, (actions, keys))
     return preds
+
+
+def _rollout_unrolled(params, cfg, model, fkv0, actions, keys, rollout_stride, latent_shape):
+    """`rollout`'s loop at trace time. The window's real context frames (the first F - i at step i)
+    are kept apart from the predicted ones (`CDiT.window_kv_parts`): the real frames' keys/values
+    do not depend on the candidate, so under the callers' vmap over candidates they stay
+    unbatched and their cross-attention is one large matmul over all candidates' queries. On a GPU
+    the straight-line graph also has no while loops (no per-iteration host round trip)."""
+    n_frames = fkv0.shape[0]
+    real = [fkv0[j] for j in range(n_frames)]  # shared by every candidate
+    own = []  # the candidate's predicted frames' kv, newest last
+    preds = []
+    for i in range(actions.shape[0]):
+        kv = model.apply(params, jnp.stack(real) if real else None, jnp.stack(own) if own else None,
+                         method=CDiT.window_kv_parts)
+        pred = _sample_from_kv(params, cfg, model, kv, actions[i], rollout_stride, keys[i], latent_shape)
+        preds.append(pred)
+        own.append(model.apply(params, pred, method=CDiT.frame_kv))
+        if real:
+            real = real[1:]
+        else:
+            own = own[1:]
+        own = own[-n_frames:]
+    return jnp.stack(preds)

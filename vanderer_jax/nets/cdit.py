@@ -35,7 +35,7 @@ from typing import Any
 import jax.numpy as jnp
 import flax.linen as nn
 
-from vanderer_jax.nets.layers import attend, dit_timestep_embedding, gelu_tanh, patchify, unpatchify
+from vanderer_jax.nets.layers import attend, attend_parts, dit_timestep_embedding, gelu_tanh, patchify, unpatchify
 
 _zeros = nn.initializers.zeros
 _xavier = nn.initializers.xavier_uniform()
@@ -110,6 +110,22 @@ class CDiT(nn.Module):
         # stored in the matmul dtype: it is only ever an attention operand
         return fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1]).astype(self.dtype or fkv.dtype)
 
+    def window_kv_parts(self, fkv_shared, fkv_own):
+        """`window_kv` of a window whose first s frames (`fkv_shared` (s, depth, 2, L, W), e.g. real
+        frames that every candidate shares) and last F - s frames (`fkv_own` (..., F-s, ...), e.g.
+        each candidate's predictions) are kept apart: a tuple of window kvs (depth, 2, s*L, W) and
+        (..., depth, 2, (F-s)*L, W), either part None when empty. `denoise` takes the tuple; the
+        attention is the same as over `window_kv` of the concatenated frames."""
+        s = 0 if fkv_shared is None else fkv_shared.shape[-5]
+        slot = jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # (F, depth, 2, 1, W)
+        parts = []
+        for fkv, sl in ((fkv_shared, slot[:s]), (fkv_own, slot[s:])):
+            if fkv is None or fkv.shape[-5] == 0:
+                continue
+            fkv = jnp.moveaxis(fkv + sl, -5, -3)
+            parts.append(fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1]).astype(self.dtype or fkv.dtype))
+        return tuple(parts)
+
     def encode_context(self, context):
         """context latents (..., F, h, w, c) -> window kv (..., depth, 2, F*L, W)."""
         return self.window_kv(self.frame_kv(context))
@@ -120,12 +136,14 @@ class CDiT(nn.Module):
         return self.t_embed(t) + self.rel_t_embed(offset) + jnp.concatenate(a, axis=-1)
 
     def denoise(self, x_t, t, kv, action, offset):
-        """x_t (..., h, w, c), t (...,), kv (..., depth, 2, F*L, W), action (..., 3), offset (...,) -> eps."""
+        """x_t (..., h, w, c), t (...,), kv (..., depth, 2, F*L, W) or a tuple of parts
+        (`window_kv_parts`), action (..., 3), offset (...,) -> eps."""
         h, w, c = self.latent_shape
         x = self._tokens(x_t)
         cvec = nn.silu(self.cond(t, action, offset))
+        parts = kv if isinstance(kv, tuple) else (kv,)  # a tuple from `window_kv_parts`
         for i, blk in enumerate(self.blocks):
-            x = blk(x, cvec, kv[..., i, 0, :, :], kv[..., i, 1, :, :])
+            x = blk(x, cvec, [p[..., i, 0, :, :] for p in parts], [p[..., i, 1, :, :] for p in parts])
         shift, scale = jnp.split(self.final_mod(cvec), 2, axis=-1)
         x = self.final_linear(_modulate(self.final_norm(x), shift, scale))
         return unpatchify(x, self.patch_size, h, w, c).astype(x_t.dtype)
@@ -152,7 +170,9 @@ class CDiTBlock(nn.Module):
         x = x + g1[..., None, :] * dense(W, "attn_out")(attend(q_, k_, v_, self.heads))
         h = _modulate(ln("norm2")(x), sh2, sc2)
         q = dense(W, "cross_q")(h)
-        x = x + g2[..., None, :] * dense(W, "cross_out")(attend(q, k, v, self.heads))
+        # k, v: lists of key/value sets (one, or the parts of `CDiT.window_kv_parts`)
+        cross = attend(q, k[0], v[0], self.heads) if len(k) == 1 else attend_parts(q, list(zip(k, v)), self.heads)
+        x = x + g2[..., None, :] * dense(W, "cross_out")(cross)
         h = _modulate(ln("norm3")(x), sh3, sc3)
         hid = int(round(self.mlp_ratio * W))
         h = dense(hid, "mlp0")(h)

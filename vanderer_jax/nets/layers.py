@@ -5,6 +5,7 @@ All modules take channels-last inputs with any number of leading (batch) axes.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -107,6 +108,28 @@ def attend(q, k, v, heads: int, mask=None):
         logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
     w = jax.nn.softmax(logits, axis=-1).astype(vh.dtype)
     out = jnp.einsum("...hqk,...khd->...qhd", w, vh)
+    return out.reshape(*lead, lq, width)
+
+
+def attend_parts(q, kvs, heads: int):
+    """`attend` over the concatenation of several key/value sets [(k1, v1), (k2, v2), ...] without
+    concatenating them: one joint softmax over all keys. Under `vmap`, a set that is not batched
+    (e.g. context frames shared by every candidate) stays unbatched, so its logits are one large
+    matmul over all queries instead of one small matmul per candidate."""
+    *lead, lq, width = q.shape
+    hd = width // heads
+    qh = q.reshape(*lead, lq, heads, hd)
+    logits, vhs = [], []
+    for k, v in kvs:
+        kh = k.reshape(*k.shape[:-2], k.shape[-2], heads, hd)
+        vhs.append(v.reshape(*v.shape[:-2], v.shape[-2], heads, hd))
+        logits.append(jnp.einsum("...qhd,...khd->...hqk", qh, kh).astype(jnp.float32) / math.sqrt(hd))
+    m = functools.reduce(jnp.maximum, [jnp.max(lg, axis=-1, keepdims=True) for lg in logits])
+    m = jax.lax.stop_gradient(m)
+    es = [jnp.exp(lg - m) for lg in logits]
+    denom = functools.reduce(jnp.add, [jnp.sum(e, axis=-1, keepdims=True) for e in es])
+    out = functools.reduce(jnp.add, [jnp.einsum("...hqk,...khd->...qhd", (e / denom).astype(vh.dtype), vh)
+                                     for e, vh in zip(es, vhs)])
     return out.reshape(*lead, lq, width)
 
 
