@@ -176,7 +176,8 @@ def rollout(params, cfg: WorldModelConfig, context_latents, waypoints, key, roll
 
     context_latents (F, h, w, c) (oldest first, the current view last), waypoints (H, 2) metres in
     the robot frame, key -> future latents (H // rollout_stride, h, w, c): the predicted views at
-    waypoints stride-1, 2 stride-1, ..., H-1. One `lax.scan` over the world-model steps; each step
+    waypoints stride-1, 2 stride-1, ..., H-1. One `lax.scan` over the world-model steps (with
+    `cfg.unroll`, a trace-time loop that keeps the real frames' keys/values shared); each step
     predicts with offset = rollout_stride and the action of `rollout_actions`, then the context
     window slides (oldest latent out, the prediction in). Only the new frame's keys/values are
     computed per step. Pure; vmap over candidates (waypoints, and keys or one shared key = common

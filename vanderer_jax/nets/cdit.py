@@ -114,8 +114,8 @@ class CDiT(nn.Module):
         """`window_kv` of a window whose first s frames (`fkv_shared` (s, depth, 2, L, W), e.g. real
         frames that every candidate shares) and last F - s frames (`fkv_own` (..., F-s, ...), e.g.
         each candidate's predictions) are kept apart: a tuple of window kvs (depth, 2, s*L, W) and
-        (..., depth, 2, (F-s)*L, W), either part None when empty. `denoise` takes the tuple; the
-        attention is the same as over `window_kv` of the concatenated frames."""
+        (..., depth, 2, (F-s)*L, W), an empty part (None or 0 frames) left out. `denoise` takes the
+        tuple; the attention is the same as over `window_kv` of the concatenated frames."""
         s = 0 if fkv_shared is None else fkv_shared.shape[-5]
         slot = jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # (F, depth, 2, 1, W)
         parts = []
