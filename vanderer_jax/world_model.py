@@ -216,8 +216,7 @@ def _rollout_unrolled(params, cfg, model, fkv0, actions, keys, rollout_stride, l
     do not depend on the candidate, so under the callers' vmap over candidates they stay
     unbatched and their cross-attention is one large matmul over all candidates' queries. On a GPU
     the straight-line graph also has no while loops (no per-iteration host round trip)."""
-    n_frames = fkv0.shape[0]
-    real = [fkv0[j] for j in range(n_frames)]  # shared by every candidate
+    real = [fkv0[j] for j in range(fkv0.shape[0])]  # shared by every candidate
     own = []  # the candidate's predicted frames' kv, newest last
     preds = []
     for i in range(actions.shape[0]):
@@ -226,9 +225,8 @@ def _rollout_unrolled(params, cfg, model, fkv0, actions, keys, rollout_stride, l
         pred = _sample_from_kv(params, cfg, model, kv, actions[i], rollout_stride, keys[i], latent_shape)
         preds.append(pred)
         own.append(model.apply(params, pred, method=CDiT.frame_kv))
-        if real:
+        if real:  # the window slides: the oldest frame, real while any is left, goes out
             real = real[1:]
         else:
             own = own[1:]
-        own = own[-n_frames:]
     return jnp.stack(preds)

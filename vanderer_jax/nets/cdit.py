@@ -105,8 +105,13 @@ class CDiT(nn.Module):
 
     def window_kv(self, fkv):
         """Per-frame kv (..., F, depth, 2, L, W) -> window kv (..., depth, 2, F*L, W) with slot vectors."""
-        fkv = fkv + jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # slot (F, depth, 2, 1, W)
-        fkv = jnp.moveaxis(fkv, -5, -3)  # (..., depth, 2, F, L, W)
+        return self._window(fkv, 0)
+
+    def _window(self, fkv, first_slot: int):
+        """Frames (..., f, depth, 2, L, W) at window positions first_slot.. -> (..., depth, 2, f*L, W)."""
+        slot = jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # (F, depth, 2, 1, W)
+        fkv = fkv + slot[first_slot:first_slot + fkv.shape[-5]]
+        fkv = jnp.moveaxis(fkv, -5, -3)  # (..., depth, 2, f, L, W)
         # stored in the matmul dtype: it is only ever an attention operand
         return fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1]).astype(self.dtype or fkv.dtype)
 
@@ -117,14 +122,8 @@ class CDiT(nn.Module):
         (..., depth, 2, (F-s)*L, W), an empty part (None or 0 frames) left out. `denoise` takes the
         tuple; the attention is the same as over `window_kv` of the concatenated frames."""
         s = 0 if fkv_shared is None else fkv_shared.shape[-5]
-        slot = jnp.moveaxis(self.slot_kv, 2, 0)[..., None, :]  # (F, depth, 2, 1, W)
-        parts = []
-        for fkv, sl in ((fkv_shared, slot[:s]), (fkv_own, slot[s:])):
-            if fkv is None or fkv.shape[-5] == 0:
-                continue
-            fkv = jnp.moveaxis(fkv + sl, -5, -3)
-            parts.append(fkv.reshape(*fkv.shape[:-3], -1, fkv.shape[-1]).astype(self.dtype or fkv.dtype))
-        return tuple(parts)
+        return tuple(self._window(fkv, first) for fkv, first in ((fkv_shared, 0), (fkv_own, s))
+                     if fkv is not None and fkv.shape[-5] > 0)
 
     def encode_context(self, context):
         """context latents (..., F, h, w, c) -> window kv (..., depth, 2, F*L, W)."""
