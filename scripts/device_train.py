@@ -84,6 +84,10 @@ def parse(argv=None):
                    help="without the vae stage: encode with the VAE shipped in this weights folder "
                         "(e.g. vanderer_jax/weights) instead of training one")
     p.add_argument("--store-dtype", default="float16", choices=("float16", "float32"))
+    p.add_argument("--outputs-stay", action="store_true",
+                   help="the outputs are used on the machine that trains them (a later call on the same warm "
+                        "device machine reads them) and are not returned through $OUT: no 16 MiB-per-file check "
+                        "(the paper preset's nets are larger)")
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--batch-size", type=int, default=None, help="override every net's batch size")
     p.add_argument("--seed", type=int, default=0)
@@ -135,7 +139,7 @@ class Run:
         from vanderer_jax.train.trainers import to_msgpack
 
         data = to_msgpack(tree)
-        if len(data) > MAX_FILE:
+        if len(data) > MAX_FILE and not self.args.outputs_stay:
             raise ValueError(f"{name}: {len(data) / 2**20:.1f} MiB exceeds the 16 MiB a device file may have; "
                              "use a smaller preset or --store-dtype float16")
         atomic_write_bytes(os.path.join(self.out, name), data)
@@ -191,6 +195,9 @@ def preflight_sizes(preset, stages, args, n_towns: int) -> dict:
         if k in ("policy", "nomad") and not args.no_finetune:
             sizes[f"{k}_towns.msgpack"] = n * n_towns  # int8 deltas
     big = {k: v for k, v in sizes.items() if v > 0.97 * MAX_FILE}
+    if args.outputs_stay:
+        log("expected outputs (staying on this machine): " + ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items()))
+        return sizes
     if big or sum(sizes.values()) > 0.95 * 64 * 2 ** 20:
         raise ValueError(f"preset {preset.name}: the outputs would not fit a device call's 16 MiB per file / "
                          f"64 MiB in all: " + ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items())
