@@ -7,6 +7,8 @@
 #   call 1:  carry [".whl"]  command: bash scripts/device_paper_tables.sh train
 #   call 2:  carry [".whl"]  command: bash scripts/device_paper_tables.sh sweep
 #            (fire it as soon as call 1 returns: a machine stays warm 30 s after a call)
+#   or, when the device time left is under ~22 min, ONE call that does both (shorter training,
+#   fewer rows):  carry [".whl"]  command: bash scripts/device_paper_tables.sh both
 #   here:    tar xzf <files_at>/runs_paper.tgz -C experiments/results/    # -> runs_paper/*.json
 #            python experiments/table1.py --preset paper --report-only
 #
@@ -33,12 +35,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 echo "setup $(( $(date +%s) - T0 )) s"
 
-case "${1:-}" in
-train)
+train() {  # train SECONDS
   # the trainer stops itself at --budget-s; `timeout` is the last resort
-  timeout $(( $(left) - 15 )) python3 scripts/device_train.py --preset paper --out build/paper_train \
-    --work build/paper_work --stages collect,policy,nomad,world_model --vae-from vanderer_jax/weights \
-    --no-finetune --outputs-stay --share nomad=0.08 --budget-s $(( $(left) - 35 )) ${TRAIN_ARGS:-}
+  timeout $(( $1 + 20 )) python3 scripts/device_train.py --preset paper --out build/paper_train \
+    --work build/paper_work --stages "${STAGES:-collect,policy,nomad,world_model}" \
+    --vae-from vanderer_jax/weights --no-finetune --outputs-stay --share nomad=0.08 --budget-s "$1" ${TRAIN_ARGS:-}
   rc=$?
   rm -rf build/paper_weights
   python3 scripts/device_train.py --unpack build/paper_train --to build/paper_weights || rc=1
@@ -47,9 +48,9 @@ train)
   tar czf "$OUT_DIR/paper_train.tgz" build/paper_train/manifest.json build/paper_train/train_log.jsonl \
     $(ls build/paper_weights/*.json build/paper_weights/*.png 2>/dev/null)
   echo "train rc=$rc at $(( $(date +%s) - T0 )) s"
-  exit $rc
-  ;;
-sweep)
+  return $rc
+}
+sweep() {
   if [ ! -f build/paper_weights/policy.msgpack ] && [ -f build/paper_train/manifest.json ]; then
     # a train call whose unpack failed: its raw outputs are still here
     python3 scripts/device_train.py --unpack build/paper_train --to build/paper_weights
@@ -68,7 +69,12 @@ sweep)
   tar czf "$OUT_DIR/runs_paper.tgz" -C build runs_paper
   cp experiments/results/table1_paper.md "$OUT_DIR/" 2>/dev/null || true
   ls -la "$OUT_DIR"
-  ;;
-*)
-  echo "usage: bash scripts/device_paper_tables.sh train|sweep"; exit 2 ;;
+}
+case "${1:-}" in
+  train) train $(( $(left) - 35 )) ;;
+  sweep) sweep ;;
+  # one call: train for TRAIN_S seconds (default 270), sweep with the rest (defaults to the two
+  # rows that matter most: VANDERER and the policy alone)
+  both) STAGES=${STAGES:-collect,policy,world_model} train "${TRAIN_S:-270}"; ROWS=${ROWS:-vanderer random} sweep ;;
+  *) echo "usage: bash scripts/device_paper_tables.sh train|sweep|both"; exit 2 ;;
 esac
