@@ -65,8 +65,9 @@ sweep() {
       --runs build/runs_paper --calls "${CALLS:-100}" --group-towns --only "$row" 2>&1 \
       | grep -v "^WARNING\|^I0000\|^W0000" | tail -25
     echo "== $row rc=${PIPESTATUS[0]} at $(( $(date +%s) - T0 )) s"
+    # after every row: a call cut short still returns the rows it finished
+    [ -d build/runs_paper ] && tar czf "$OUT_DIR/runs_paper.tgz" -C build runs_paper
   done
-  tar czf "$OUT_DIR/runs_paper.tgz" -C build runs_paper
   cp experiments/results/table1_paper.md "$OUT_DIR/" 2>/dev/null || true
   ls -la "$OUT_DIR"
 }
