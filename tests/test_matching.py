@@ -396,6 +396,31 @@ def test_gemm_novelty_equals_reference(cost, stride, integer):
     assert np.isnan(out[1]) and np.isfinite(out[[0, 2, 3, 4]]).all()
 
 
+def test_unmatched_far_gemm_minima_against_exact_pairs():
+    """The GEMM path takes unmatched_far's NN distances from the GEMM's minima (no argmin, no
+    recompute): every pair cost within cancellation error of the exact one (numpy); `novelty`
+    re-scores each candidate's best entry exactly, so it equals the exact novelty and a map
+    against itself is exactly 0 (36-channel neighbourhood descriptors, as the cpu preset)."""
+    r = np.random.default_rng(13)
+    lat = r.standard_normal((3, 8, 8, 4)).astype(np.float32)
+    dbl = (1.0 + r.standard_normal((6, 8, 8, 4))).astype(np.float32)  # mu = 1: centring at work
+    dbl[1] = lat[0]  # an identical revisit
+    dbl[4] = lat[2] + 0.01 * r.standard_normal((8, 8, 4))  # a near one
+    pred, db = (np.asarray(matching.patch_descriptors(jnp.asarray(x), "neighbourhood")) for x in (lat, dbl))
+    valid = np.array([True, True, True, False, True, True])
+    pdb = matching.prepare_database(db, valid)
+    q = jnp.asarray(pred.reshape(3, 64, 36))
+    tile = jax.jit(matching._tile, static_argnames=("E", "top_k", "cost", "stride"))(
+        q, q - pdb.mu, pdb, 0, E=6, top_k=16, cost="unmatched_far", stride=1)
+    want = np.array([[np_cost("unmatched_far", pred[n], db[m], 16) for m in range(6)] for n in range(3)])
+    np.testing.assert_allclose(tile, want, rtol=1e-4, atol=1e-2)  # ~sqrt(eps) |a| near 0
+    got = np.asarray(matching.novelty(pred, db, valid, 16, "unmatched_far"))
+    np.testing.assert_allclose(got, np_novelty("unmatched_far", pred, db, valid, 16), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got, matching._novelty_reference(pred, db, valid, 16, "unmatched_far", 1, 4),
+                               rtol=1e-6)
+    assert got[0] == 0.0 and 0.0 < got[2] < 0.1
+
+
 def test_prepared_database_reused_inside_jit():
     r = np.random.default_rng(12)
     db = r.standard_normal((6, 8, 8, 4)).astype(np.float32)

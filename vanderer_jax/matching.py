@@ -507,23 +507,28 @@ def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride
     # laid out (E, Q, nc*P) so that the search is a reduction over a major axis (vectorised)
     arow = jnp.concatenate([jnp.ones((nc * P, 1), a.dtype), -2.0 * a.reshape(nc * P, c)], -1)
     s_row = lax.dot_general(brow, arow, dims, precision=hi).reshape(E, Q, nc * P)
-    # entry -> query: argmin_i |a_i|^2 - 2 a_i.b_j (|b_j|^2 is constant), laid out (nc, P, E*Q)
-    af = a.reshape(nc * P, c)
-    acol = jnp.concatenate([jnp.sum(af * af, axis=-1, keepdims=True), -2.0 * af], -1)
-    nn_ab = jnp.minimum(_argmin_axis1(s_row, w), Q - 1).reshape(E, nc, P).transpose(1, 0, 2)
-    if cost == "unmatched_far":  # needs no matching, only the query -> entry neighbours
-        nn_ba = jnp.zeros((nc, E, Q), jnp.int32)
-    else:
-        s_col = lax.dot_general(acol, bcol, dims, precision=hi).reshape(nc, P, E * Q)
-        nn_ba = jnp.minimum(_argmin_axis1(s_col, w), P - 1).reshape(nc, E, Q)
-    ent = lax.dynamic_slice_in_dim(pdb.entries, e0, E).reshape(E, Q, c)
     ok = lax.dynamic_slice_in_dim(pdb.finite, e0, E)[None, :] & jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None]
+    af = a.reshape(nc * P, c)
+    aa = jnp.sum(af * af, axis=-1, keepdims=True)
+    if cost == "unmatched_far":
+        # only the NN distances are needed, not which patch is the neighbour: |a_i - b_nn|^2 =
+        # |a_i|^2 + min_j s_row, one min-reduction instead of the argmin's two + a gather and an
+        # exact recompute. Centred, so the cancellation error is small (~sqrt(eps) |a| at 0);
+        # `_novelty_prepared` re-scores the best entry exactly
+        nn_d = jnp.sqrt(jnp.maximum(aa[:, 0] + jnp.min(s_row, axis=1), 0.0))  # (E, nc*P)
+        nn_d = nn_d.reshape(E, nc, P).transpose(1, 0, 2)
+        res = jax.vmap(jax.vmap(lambda d: _top_k_mean(d, jnp.ones(d.shape, bool), top_k)))(nn_d)
+        return jnp.where(ok, res, jnp.nan).astype(q.dtype)
+    # entry -> query: argmin_i |a_i|^2 - 2 a_i.b_j (|b_j|^2 is constant), laid out (nc, P, E*Q)
+    acol = jnp.concatenate([aa, -2.0 * af], -1)
+    nn_ab = jnp.minimum(_argmin_axis1(s_row, w), Q - 1).reshape(E, nc, P).transpose(1, 0, 2)
+    s_col = lax.dot_general(acol, bcol, dims, precision=hi).reshape(nc, P, E * Q)
+    nn_ba = jnp.minimum(_argmin_axis1(s_col, w), P - 1).reshape(nc, E, Q)
+    ent = lax.dynamic_slice_in_dim(pdb.entries, e0, E).reshape(E, Q, c)
 
     def pair(qn, nab, nba, e):
-        if cost == "unmatched_far" or cost == "paper":
+        if cost == "paper":
             nn_d = jnp.sqrt(jnp.sum(jnp.square(qn - e[nab]), axis=-1))
-        if cost == "unmatched_far":
-            return _top_k_mean(nn_d, jnp.ones(nn_d.shape, bool), top_k)
         if stride == 1:
             matched = nba[nab] == jnp.arange(P, dtype=jnp.int32)
         else:
@@ -596,7 +601,15 @@ def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride
         costs = tiles.reshape(n_cb, n_ch, nc, E).transpose(0, 2, 1, 3).reshape(n_cb * nc, n_ch * E)
         costs = costs[:N, :M]
     costs = jnp.where(pdb.valid[None, :], costs, jnp.inf)
-    return jnp.min(costs, axis=1).reshape(lead)
+    best = jnp.min(costs, axis=1)
+    if cost == "unmatched_far":
+        # `_tile` takes unmatched_far's NN distances from the GEMM's minima, which cancellation
+        # puts ~sqrt(eps) |a| off near 0 (a map against itself scores ~2e-3, not 0): re-score
+        # each candidate's best entry with the exact per-pair kernel (N pairs, not N*M)
+        arg = jnp.argmin(costs, axis=1)
+        exact = jax.vmap(lambda a, b: _unmatched_far(a, b, top_k, 1))(pred.reshape((-1, h, w, c)), pdb.entries[arg])
+        best = jnp.where(jnp.isfinite(best), exact, best)  # keep +inf (nothing valid) and NaN
+    return best.reshape(lead)
 
 
 @partial(jax.jit, static_argnames=("top_k", "cost", "stride", "pair_batch", "gemm"))
@@ -626,8 +639,9 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
     "unmatched_far" and "aligned_l2" (and, on backends in GEMM_MATCHING_BACKENDS, all costs)
     take the GEMM path: both nearest-neighbour searches of a candidate against a tile of entries
     as GEMMs over [|b|^2, b] / [|a|^2, a] (database side precomputed once, `prepare_database`),
-    lowest-index argmins from two vertical block-min reductions; the others keep the per-pair
-    direct-difference kernel (`_novelty_reference`), measured as fast on the 2-core CPU.
+    lowest-index argmins from two vertical block-min reductions ("unmatched_far": NN distances
+    from the GEMM's minima, no argmin, each candidate's best entry re-scored exactly); the
+    others keep the per-pair direct-difference kernel (`_novelty_reference`), measured as fast on the 2-core CPU.
     """
     _check_cost(cost)
     if jnp.ndim(pred) < 3:
