@@ -41,7 +41,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vanderer_jax import guidance, pretrained  # noqa: E402
 from vanderer_jax.config import cost_spec, get_preset, parse_cost_spec  # noqa: E402
-from vanderer_jax.machine import cpu_name  # noqa: E402
+from vanderer_jax.machine import cpu_name, cpu_steal_s  # noqa: E402
 
 # Dense peaks of the cards we are lent (FLOP/s). The nets run in float32; XLA on Hopper runs
 # float32 matmuls as TF32 by default, so TF32 is the default ceiling (bf16 would be 2x).
@@ -353,6 +353,7 @@ def sweep_points(base, quick: bool):
 
 
 def main(argv=None):
+    steal0 = cpu_steal_s()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--strategy", default="vanderer")
@@ -460,6 +461,10 @@ def main(argv=None):
     if args.breakdown:
         print("breakdown (each part jitted on its own):")
         parts = breakdown(params, base, args.repeats, variants)
+    steal = None if steal0 is None else cpu_steal_s() - steal0
+    if steal is not None:
+        print(f"CPU time stolen by the VM's host during this run: {steal:.1f} s"
+              + ("  (timings are unreliable)" if steal > 2 else ""))
     tag = f"_{args.tag}" if args.tag else ""
     out = args.out or os.path.join(os.path.dirname(__file__), "results",
                                    f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
@@ -469,7 +474,7 @@ def main(argv=None):
     with open(out, "w") as f:
         json.dump({"device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
                    "peak_flops": peak, "peak_note": peak_note, "frames": args.frames,
-                   "xla_flags": env_flags, "load_avg": os.getloadavg(), "rows": rows, "latent_cache": cache, "breakdown": parts,
+                   "xla_flags": env_flags, "load_avg": os.getloadavg(), "cpu_steal_s": steal, "rows": rows, "latent_cache": cache, "breakdown": parts,
                    "dtype_ranking": ranking},
                   f, indent=2)
     print(f"wrote {out}")

@@ -27,7 +27,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from vanderer_jax import matching as new  # noqa: E402
-from vanderer_jax.machine import machine_name  # noqa: E402
+from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
 
 
 def main(argv=None):
@@ -60,6 +60,7 @@ def main(argv=None):
                                v, k, a.cost)
         fns[name] = jax.jit(f).lower(*args).compile()
     vals = {n: np.asarray(f(*args)) for n, f in fns.items()}
+    steal0 = cpu_steal_s()
     wall = {n: [] for n in fns}
     cpu = {n: [] for n in fns}
     for r in range(a.rounds):
@@ -76,11 +77,14 @@ def main(argv=None):
     for n, s in summary.items():
         print(f"  {n}: median {s['median_ms']:7.1f} ms  p90 {s['p90_ms']:7.1f}  min {s['min_ms']:7.1f}  "
               f"cpu-time median {s['cpu_median_ms']:7.1f} ms")
+    steal = None if steal0 is None else cpu_steal_s() - steal0
+    if steal is not None:
+        print(f"  CPU time stolen by the VM's host during the timed rounds: {steal:.1f} s")
     print(f"  paired ratio new/old (median over rounds): {paired:.3f}; max |new - old| novelty {diff:.2e}")
     if a.out:
         with open(a.out, "w") as fh:
             json.dump({"machine": machine_name(), "args": vars(a), "summary": summary, "paired_ratio": paired,
-                       "max_abs_diff": diff, "wall_ms": wall, "cpu_ms": cpu}, fh)
+                       "max_abs_diff": diff, "cpu_steal_s": steal, "wall_ms": wall, "cpu_ms": cpu}, fh)
         print(f"wrote {a.out}")
 
 

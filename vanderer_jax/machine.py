@@ -24,3 +24,18 @@ def machine_name() -> str:
 
     dev = jax.devices()[0]
     return f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)} / {cpu_name()} x{os.cpu_count()}"
+
+
+def cpu_steal_s(stat_path: str = "/proc/stat") -> float | None:
+    """CPU time the hypervisor has taken from this VM since boot, summed over cores (the `steal`
+    field of /proc/stat), in seconds; None where the kernel does not report it. Benchmarks print
+    the steal during a run: a shared VM's host can take tens of seconds of CPU from a
+    one-minute benchmark, which slows every part alike (benchmarks/NOTES.md, session 6)."""
+    try:
+        with open(stat_path) as f:
+            fields = f.readline().split()
+        if fields[0] != "cpu" or len(fields) < 9:
+            return None
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None

@@ -1,0 +1,44 @@
+"""The machine facts that benchmarks print and runs store, and the A/B matching benchmark."""
+
+import os
+import subprocess
+import sys
+
+from vanderer_jax.machine import cpu_steal_s, machine_name
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_cpu_steal_reads_the_steal_field(tmp_path):
+    stat = tmp_path / "stat"
+    hz = os.sysconf("SC_CLK_TCK")
+    stat.write_text(f"cpu  100 0 50 900 3 0 1 {7 * hz} 0 0\ncpu0 50 0 25 450 1 0 0 0 0 0\n")
+    assert cpu_steal_s(str(stat)) == 7.0
+    stat.write_text("intr 1 2 3\n")  # not a cpu line
+    assert cpu_steal_s(str(stat)) is None
+    assert cpu_steal_s(str(tmp_path / "missing")) is None
+    here = cpu_steal_s()
+    assert here is None or here >= 0
+
+
+def test_machine_name_names_the_platform():
+    import jax
+
+    assert machine_name().startswith(jax.devices()[0].platform + ":")
+
+
+def test_matching_ab_runs_and_agrees_with_itself(tmp_path):
+    out = tmp_path / "ab.json"
+    mod = os.path.join(ROOT, "vanderer_jax", "matching.py")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--old", mod,
+                        "--rounds", "2", "--n", "2", "--m", "4", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import json
+
+    d = json.load(open(out))
+    assert d["max_abs_diff"] == 0.0  # the same module on both sides
+    assert set(d["summary"]) == {"old", "new"}
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--old",
+                        str(tmp_path / "nope.py")], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "no such file" in r.stderr
