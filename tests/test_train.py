@@ -243,3 +243,22 @@ def test_train_cli_errors(tmp_path):
                      "--steps", "1", "--town", "town01"]) == 2
     assert cli.main(["train", "vae", "--preset", "cpu", "--data", d, "--out", str(tmp_path / "w"),
                      "--steps", "1"]) == 2  # 32 px data, 128 px preset
+
+
+def test_preflight_refuses_paper_outputs_unless_they_stay(tmp_path):
+    """The paper preset's nets exceed what a device call returns (16 MiB a file): refused up
+    front, before GPU time is spent, unless --outputs-stay says a later call on the same warm
+    machine reads them (scripts/device_paper_tables.sh)."""
+    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    try:
+        import device_train
+    finally:
+        sys.path.pop(0)
+    from vanderer_jax.config import get_preset
+
+    stages = ["policy", "world_model"]
+    base = ["--out", str(tmp_path / "o"), "--preset", "paper", "--no-finetune"]
+    with pytest.raises(ValueError, match="would not fit"):
+        device_train.preflight_sizes(get_preset("paper"), stages, device_train.parse(base), 5)
+    sizes = device_train.preflight_sizes(get_preset("paper"), stages, device_train.parse(base + ["--outputs-stay"]), 5)
+    assert sizes["world_model.msgpack"] > 16 * 2 ** 20
