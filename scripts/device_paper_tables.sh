@@ -29,15 +29,18 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 left() { echo $(( BUDGET - ($(date +%s) - T0) )); }
 echo "setup $(( $(date +%s) - T0 )) s"
 
+unpack() {  # the trainer's outputs -> a weights folder, with the shipped VAE they were encoded by
+  rm -rf build/paper_weights
+  python3 scripts/device_train.py --unpack build/paper_train --to build/paper_weights || return 1
+  cp vanderer_jax/weights/vae.msgpack vanderer_jax/weights/vae.json build/paper_weights/
+}
 train() {  # train SECONDS
   # the trainer stops itself at --budget-s; `timeout` is the last resort
   timeout $(( $1 + 20 )) python3 scripts/device_train.py --preset paper --out build/paper_train \
     --work build/paper_work --stages "${STAGES:-collect,policy,nomad,world_model}" \
     --vae-from vanderer_jax/weights --no-finetune --outputs-stay --share nomad=0.08 --budget-s "$1" ${TRAIN_ARGS:-}
   rc=$?
-  rm -rf build/paper_weights
-  python3 scripts/device_train.py --unpack build/paper_train --to build/paper_weights || rc=1
-  cp vanderer_jax/weights/vae.msgpack vanderer_jax/weights/vae.json build/paper_weights/
+  unpack || rc=1
   ls -la build/paper_weights
   tar czf "$OUT_DIR/paper_train.tgz" build/paper_train/manifest.json build/paper_train/train_log.jsonl \
     $(ls build/paper_weights/*.json build/paper_weights/*.png 2>/dev/null)
@@ -46,9 +49,7 @@ train() {  # train SECONDS
 }
 sweep() {
   if [ ! -f build/paper_weights/policy.msgpack ] && [ -f build/paper_train/manifest.json ]; then
-    # a train call whose unpack failed: its raw outputs are still here
-    python3 scripts/device_train.py --unpack build/paper_train --to build/paper_weights
-    cp vanderer_jax/weights/vae.msgpack vanderer_jax/weights/vae.json build/paper_weights/
+    unpack  # a train call whose unpack failed: its raw outputs are still here
   fi
   [ -f build/paper_weights/policy.msgpack ] || { echo "no build/paper_weights: run 'train' on this machine first"; exit 2; }
   for row in ${ROWS:-vanderer random rnd nomad vanderer:paper}; do

@@ -194,15 +194,15 @@ def preflight_sizes(preset, stages, args, n_towns: int) -> dict:
         sizes[f"{k}.msgpack"] = n * per
         if k in ("policy", "nomad") and not args.no_finetune:
             sizes[f"{k}_towns.msgpack"] = n * n_towns  # int8 deltas
-    big = {k: v for k, v in sizes.items() if v > 0.97 * MAX_FILE}
+    listing = ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items())
     if args.outputs_stay:
-        log("expected outputs (staying on this machine): " + ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items()))
+        log(f"expected outputs (staying on this machine): {listing}")
         return sizes
+    big = {k: v for k, v in sizes.items() if v > 0.97 * MAX_FILE}
     if big or sum(sizes.values()) > 0.95 * 64 * 2 ** 20:
         raise ValueError(f"preset {preset.name}: the outputs would not fit a device call's 16 MiB per file / "
-                         f"64 MiB in all: " + ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items())
-                         + "; use --preset cpu, fewer --stages or --no-finetune")
-    log("expected outputs: " + ", ".join(f"{k} ~{v / 2**20:.1f} MiB" for k, v in sizes.items()))
+                         f"64 MiB in all: {listing}; use --preset cpu, fewer --stages or --no-finetune")
+    log(f"expected outputs: {listing}")
     return sizes
 
 
