@@ -13,7 +13,7 @@ from vanderer_jax.nets import cdit as cdit_mod
 from vanderer_jax.nets import rnd, vae
 from vanderer_jax.nets.context_transformer import context_transformer_from_config
 from vanderer_jax.nets.efficientnet import EfficientNetEncoder
-from vanderer_jax.nets.layers import count_params, patchify, unpatchify
+from vanderer_jax.nets.layers import attend, attend_parts, count_params, patchify, unpatchify
 from vanderer_jax.nets.nomad import nomad_encoder_from_config
 from vanderer_jax.nets.unet1d import ConditionalUnet1D, unet_from_config
 
@@ -97,6 +97,43 @@ def test_vae_encode_decode_shapes_uint8():
     assert np.isfinite(float(loss)) and float(aux["kl"]) >= 0.0
     with pytest.raises(ValueError, match="shape"):
         vae.vae_encode(params, cfg, img[..., :2])
+
+
+def _attention_numpy(q, k, v, heads, mask=None):
+    """Textbook multi-head attention in float64: softmax(q k^T / sqrt(d)) v per head."""
+    q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
+    lq, width = q.shape[-2:]
+    d = width // heads
+    out = np.zeros(q.shape)
+    for h in range(heads):
+        sl = slice(h * d, (h + 1) * d)
+        logits = q[..., sl] @ np.swapaxes(k[..., sl], -1, -2) / np.sqrt(d)
+        if mask is not None:
+            logits = np.where(mask[..., None, :], logits, -np.inf)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        out[..., sl] = (w / w.sum(-1, keepdims=True)) @ v[..., sl]
+    return out
+
+
+def test_attention_against_numpy():
+    # attend (self / masked) and attend_parts (one softmax over several key sets, one of them
+    # shared across a vmapped batch, as the unrolled world-model rollout calls it)
+    ks = jax.random.split(jax.random.key(3), 6)
+    q = 2.0 * jax.random.normal(ks[0], (3, 5, 8))
+    k = 2.0 * jax.random.normal(ks[1], (3, 7, 8))
+    v = jax.random.normal(ks[2], (3, 7, 8))
+    np.testing.assert_allclose(attend(q, k, v, 2), _attention_numpy(q, k, v, 2), rtol=1e-5, atol=1e-6)
+    mask = jnp.arange(7)[None, :] < jnp.array([[7], [3], [1]])
+    np.testing.assert_allclose(attend(q, k, v, 2, mask), _attention_numpy(q, k, v, 2, np.asarray(mask)),
+                               rtol=1e-5, atol=1e-6)
+    k_shared, v_shared = jax.random.normal(ks[3], (4, 8)), jax.random.normal(ks[4], (4, 8))
+    parts = jax.vmap(lambda qi, ki, vi: attend_parts(qi, [(k_shared, v_shared), (ki, vi)], 4))(q, k, v)
+    cat = lambda a, b: np.concatenate([np.broadcast_to(a, (3,) + a.shape), b], axis=1)  # noqa: E731
+    np.testing.assert_allclose(parts, _attention_numpy(q, cat(np.asarray(k_shared), np.asarray(k)),
+                                                       cat(np.asarray(v_shared), np.asarray(v)), 4),
+                               rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="mask"):
+        attend_parts(q, [(k, v), (k, v)], 2, mask)
 
 
 def test_cdit_fresh_predicts_zero_and_kv_reuse():

@@ -96,41 +96,44 @@ def attend(q, k, v, heads: int, mask=None):
 
     mask: optional boolean (..., Lk), True = attend.
     """
-    *lead, lq, width = q.shape
-    lk = k.shape[-2]
-    hd = width // heads
-    qh = q.reshape(*lead, lq, heads, hd)
-    kh = k.reshape(*k.shape[:-2], lk, heads, hd)
-    vh = v.reshape(*v.shape[:-2], lk, heads, hd)
-    # softmax in float32 even when q/k/v are bfloat16 (mixed precision); a no-op for float32
-    logits = jnp.einsum("...qhd,...khd->...hqk", qh, kh).astype(jnp.float32) / math.sqrt(hd)
-    if mask is not None:
-        logits = jnp.where(mask[..., None, None, :], logits, jnp.finfo(logits.dtype).min)
-    w = jax.nn.softmax(logits, axis=-1).astype(vh.dtype)
-    out = jnp.einsum("...hqk,...khd->...qhd", w, vh)
-    return out.reshape(*lead, lq, width)
+    return attend_parts(q, [(k, v)], heads, mask)
 
 
-def attend_parts(q, kvs, heads: int):
+def attend_parts(q, kvs, heads: int, mask=None):
     """`attend` over the concatenation of several key/value sets [(k1, v1), (k2, v2), ...] without
     concatenating them: one joint softmax over all keys. Under `vmap`, a set that is not batched
     (e.g. context frames shared by every candidate) stays unbatched, so its logits are one large
-    matmul over all queries instead of one small matmul per candidate."""
+    matmul over all queries instead of one small matmul per candidate. mask: as `attend`'s, for a
+    single key/value set.
+
+    Laid out for the CPU, where the (Lq, Lk) logits' memory passes, not the FLOPs, are what
+    attention costs (benchmarks/NOTES.md, session 7): q, k, v go heads-major (..., h, L, d) before
+    both matmuls, so each is a plain batched GEMM and XLA transposes no logits; 1/sqrt(d) scales
+    q, not the logits; the softmax is normalised after the value matmul (sum_k e_qk v_k /
+    sum_k e_qk, as flash attention does), on (Lq, d) instead of (Lq, Lk).
+    """
     *lead, lq, width = q.shape
     hd = width // heads
-    qh = q.reshape(*lead, lq, heads, hd)
+    qh = jnp.swapaxes((q * (1.0 / math.sqrt(hd))).reshape(*lead, lq, heads, hd), -2, -3)  # (..., h, q, d)
+    if mask is not None and len(kvs) != 1:
+        raise ValueError("attend_parts: a mask needs exactly one key/value set")
     logits, vhs = [], []
     for k, v in kvs:
-        kh = k.reshape(*k.shape[:-2], k.shape[-2], heads, hd)
-        vhs.append(v.reshape(*v.shape[:-2], v.shape[-2], heads, hd))
-        logits.append(jnp.einsum("...qhd,...khd->...hqk", qh, kh).astype(jnp.float32) / math.sqrt(hd))
+        kh = jnp.swapaxes(k.reshape(*k.shape[:-2], k.shape[-2], heads, hd), -2, -3)  # (..., h, k, d)
+        vhs.append(jnp.swapaxes(v.reshape(*v.shape[:-2], v.shape[-2], heads, hd), -2, -3))
+        # softmax in float32 even when q/k/v are bfloat16 (mixed precision); a no-op for float32
+        lg = jnp.einsum("...hqd,...hkd->...hqk", qh, kh).astype(jnp.float32)
+        if mask is not None:
+            lg = jnp.where(mask[..., None, None, :], lg, jnp.finfo(lg.dtype).min)
+        logits.append(lg)
     m = functools.reduce(jnp.maximum, [jnp.max(lg, axis=-1, keepdims=True) for lg in logits])
     m = jax.lax.stop_gradient(m)
     es = [jnp.exp(lg - m) for lg in logits]
-    denom = functools.reduce(jnp.add, [jnp.sum(e, axis=-1, keepdims=True) for e in es])
-    out = functools.reduce(jnp.add, [jnp.einsum("...hqk,...khd->...qhd", (e / denom).astype(vh.dtype), vh)
-                                     for e, vh in zip(es, vhs)])
-    return out.reshape(*lead, lq, width)
+    denom = functools.reduce(jnp.add, [jnp.sum(e, axis=-1) for e in es])  # (..., h, q)
+    out = functools.reduce(jnp.add, [jnp.einsum("...hqk,...hkd->...hqd", e.astype(vh.dtype), vh)
+                                     .astype(jnp.float32) for e, vh in zip(es, vhs)])
+    out = jnp.swapaxes(out / denom[..., None], -2, -3)  # (..., q, h, d)
+    return out.astype(q.dtype).reshape(*lead, lq, width)
 
 
 class SelfAttention(nn.Module):
