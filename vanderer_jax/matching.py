@@ -493,6 +493,41 @@ def _argmin_axis1(x: jax.Array, block: int) -> jax.Array:
                     lambda: fast)
 
 
+def _tile_operands(q, a, pdb: PreparedDatabase, e0, E: int):
+    """The query -> entry score array of nc queries q (nc, P, c) (a: the same, centred) against
+    entries e0 .. e0+E-1, laid out (E, Q, nc*P) so that the search is a reduction over a major
+    axis (vectorised): s_row = |b_j|^2 - 2 a_i.b_j (|a_i|^2 is constant along the search); also
+    |a_i|^2 (nc*P, 1) and which pairs are finite (nc, E)."""
+    Q = pdb.entries.shape[1] * pdb.entries.shape[2]
+    nc, P, c = q.shape
+    brow = lax.dynamic_slice_in_dim(pdb.row_b, e0 * Q, E * Q)  # (E*Q, c+1)
+    arow = jnp.concatenate([jnp.ones((nc * P, 1), a.dtype), -2.0 * a.reshape(nc * P, c)], -1)
+    s_row = lax.dot_general(brow, arow, (((1,), (1,)), ((), ())),
+                            precision=lax.Precision.HIGHEST).reshape(E, Q, nc * P)
+    ok = lax.dynamic_slice_in_dim(pdb.finite, e0, E)[None, :] & jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None]
+    af = a.reshape(nc * P, c)
+    return s_row, jnp.sum(af * af, axis=-1, keepdims=True), ok
+
+
+def _tile_nn_dists(q, a, pdb: PreparedDatabase, e0, E: int):
+    """unmatched_far's per-query-patch NN distances (nc, E, P) of a tile, and its finite pairs
+    (nc, E). Only the distances are needed, not which patch is the neighbour: |a_i - b_nn|^2 =
+    |a_i|^2 + min_j s_row, one min-reduction instead of an argmin's two + a gather and an exact
+    recompute. Centred, so the cancellation error is small (~sqrt(eps) |a| at 0);
+    `_novelty_prepared` re-scores the best entry exactly."""
+    nc, P, _ = q.shape
+    s_row, aa, ok = _tile_operands(q, a, pdb, e0, E)
+    nn_d = jnp.sqrt(jnp.maximum(aa[:, 0] + jnp.min(s_row, axis=1), 0.0))  # (E, nc*P)
+    return nn_d.reshape(E, nc, P).transpose(1, 0, 2), ok
+
+
+def _top_k_means(d, k: int):
+    """`_top_k_mean` of every row of d (..., P), all rows in one batched bisection."""
+    flat = d.reshape(-1, d.shape[-1])
+    out = jax.vmap(lambda v: _top_k_mean(v, jnp.ones(v.shape, bool), k))(flat)
+    return out.reshape(d.shape[:-1])
+
+
 def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride: int):
     """Costs (nc, E) of nc queries q (nc, P, c) (a: the same, centred) against entries
     e0 .. e0+E-1: both nearest-neighbour searches as GEMMs over all E entries at once."""
@@ -500,25 +535,13 @@ def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride
     nc = q.shape[0]
     P = Q = h * w
     hi = lax.Precision.HIGHEST
-    brow = lax.dynamic_slice_in_dim(pdb.row_b, e0 * Q, E * Q)  # (E*Q, c+1)
-    bcol = lax.dynamic_slice_in_dim(pdb.col_b, e0 * Q, E * Q)
     dims = (((1,), (1,)), ((), ()))
-    # query -> entry: argmin_j |b_j|^2 - 2 a_i.b_j (|a_i|^2 is constant along the search);
-    # laid out (E, Q, nc*P) so that the search is a reduction over a major axis (vectorised)
-    arow = jnp.concatenate([jnp.ones((nc * P, 1), a.dtype), -2.0 * a.reshape(nc * P, c)], -1)
-    s_row = lax.dot_general(brow, arow, dims, precision=hi).reshape(E, Q, nc * P)
-    ok = lax.dynamic_slice_in_dim(pdb.finite, e0, E)[None, :] & jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None]
-    af = a.reshape(nc * P, c)
-    aa = jnp.sum(af * af, axis=-1, keepdims=True)
     if cost == "unmatched_far":
-        # only the NN distances are needed, not which patch is the neighbour: |a_i - b_nn|^2 =
-        # |a_i|^2 + min_j s_row, one min-reduction instead of the argmin's two + a gather and an
-        # exact recompute. Centred, so the cancellation error is small (~sqrt(eps) |a| at 0);
-        # `_novelty_prepared` re-scores the best entry exactly
-        nn_d = jnp.sqrt(jnp.maximum(aa[:, 0] + jnp.min(s_row, axis=1), 0.0))  # (E, nc*P)
-        nn_d = nn_d.reshape(E, nc, P).transpose(1, 0, 2)
-        res = jax.vmap(jax.vmap(lambda d: _top_k_mean(d, jnp.ones(d.shape, bool), top_k)))(nn_d)
-        return jnp.where(ok, res, jnp.nan).astype(q.dtype)
+        nn_d, ok = _tile_nn_dists(q, a, pdb, e0, E)
+        return jnp.where(ok, _top_k_means(nn_d, top_k), jnp.nan).astype(q.dtype)
+    s_row, aa, ok = _tile_operands(q, a, pdb, e0, E)
+    af = a.reshape(nc * P, c)
+    bcol = lax.dynamic_slice_in_dim(pdb.col_b, e0 * Q, E * Q)
     # entry -> query: argmin_i |a_i|^2 - 2 a_i.b_j (|b_j|^2 is constant), laid out (nc, P, E*Q)
     acol = jnp.concatenate([aa, -2.0 * af], -1)
     nn_ab = jnp.minimum(_argmin_axis1(s_row, w), Q - 1).reshape(E, nc, P).transpose(1, 0, 2)
@@ -547,8 +570,7 @@ def _aligned_l2_all(q, pdb: PreparedDatabase, top_k: int):
     ent = pdb.entries.reshape(M, h * w, c)
     d = jnp.sqrt(jnp.sum(jnp.square(q[:, None] - ent[None]), axis=-1))  # (N, M, P)
     ok = jnp.all(jnp.isfinite(q), axis=(1, 2))[:, None] & pdb.finite[None, :]
-    tk = jax.vmap(jax.vmap(lambda v: _top_k_mean(v, jnp.ones(v.shape, bool), top_k)))(d)
-    return jnp.where(ok, tk, jnp.nan).astype(q.dtype)
+    return jnp.where(ok, _top_k_means(d, top_k), jnp.nan).astype(q.dtype)
 
 
 def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
@@ -593,13 +615,20 @@ def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride
         qc = (qp - pdb.mu).reshape(n_cb, nc, h * w, c)
         qp = qp.reshape(n_cb, nc, h * w, c)
 
-        def one(t):  # tile t = candidate block * n_ch + entry chunk
-            cb, ch = t // n_ch, t % n_ch
-            return _tile(qp[cb], qc[cb], pdb, ch * E, E, top_k, cost, stride)
+        def untile(x):  # (n_cb*n_ch, nc, E, ...) -> (N, M, ...)
+            x = x.reshape(n_cb, n_ch, nc, E, *x.shape[3:]).swapaxes(1, 2)
+            return x.reshape(n_cb * nc, n_ch * E, *x.shape[4:])[:N, :M]
 
-        tiles = lax.map(one, jnp.arange(n_cb * n_ch, dtype=jnp.int32))  # (n_cb*n_ch, nc, E)
-        costs = tiles.reshape(n_cb, n_ch, nc, E).transpose(0, 2, 1, 3).reshape(n_cb * nc, n_ch * E)
-        costs = costs[:N, :M]
+        tile_ids = jnp.arange(n_cb * n_ch, dtype=jnp.int32)  # tile t = candidate block * n_ch + entry chunk
+        if cost == "unmatched_far":
+            # the tiles give NN distances only; the top-k means of all N x M pairs are then one
+            # batched bisection (inside the tiles it was one small loop per tile: 512 tiles x 31
+            # rounds at the cpu preset's sizes, loop overhead dominating)
+            d, ok = lax.map(lambda t: _tile_nn_dists(qp[t // n_ch], qc[t // n_ch], pdb, t % n_ch * E, E), tile_ids)
+            costs = jnp.where(untile(ok), _top_k_means(untile(d), top_k), jnp.nan).astype(q.dtype)
+        else:
+            costs = untile(lax.map(lambda t: _tile(qp[t // n_ch], qc[t // n_ch], pdb, t % n_ch * E, E,
+                                                   top_k, cost, stride), tile_ids))
     costs = jnp.where(pdb.valid[None, :], costs, jnp.inf)
     best = jnp.min(costs, axis=1)
     if cost == "unmatched_far":
