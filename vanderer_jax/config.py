@@ -321,7 +321,8 @@ def _cpu() -> Preset:
     # 479 ms median there with the default cost (session 4, load 0.4-1.5), ~1.0 s under load 4,
     # 1.15-1.23 s on session 5's slower VM (everything 2.4x slower, benchmarks/NOTES.md), and
     # 0.94-1.02 s there with the unrolled rollout (unroll=True below), 939 ms in session 6 with
-    # matching from the GEMM's minima, measured with 0 s of CPU stolen by the VM's host;
+    # matching from the GEMM's minima, measured with 0 s of CPU stolen by the VM's host; 919 ms
+    # in session 7 with attention laid out for the CPU (world model 361 ms);
     # the shipped weights are this preset's, and Table I (README) was run with it.
     return Preset(
         name="cpu",
