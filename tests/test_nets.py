@@ -15,7 +15,7 @@ from vanderer_jax.nets.context_transformer import context_transformer_from_confi
 from vanderer_jax.nets.efficientnet import EfficientNetEncoder
 from vanderer_jax.nets.layers import attend, attend_parts, count_params, patchify, unpatchify
 from vanderer_jax.nets.nomad import nomad_encoder_from_config
-from vanderer_jax.nets.unet1d import ConditionalUnet1D, unet_from_config
+from vanderer_jax.nets.unet1d import ConditionalUnet1D, Conv1D, unet_from_config
 
 TINY = get_preset("tiny")
 LS = TINY.vae.latent_shape
@@ -48,6 +48,24 @@ def test_efficientnet_b0_param_count_matches_torchvision_features():
     m = EfficientNetEncoder(1.0, 1.0, 256)
     shapes = jax.eval_shape(lambda: m.init(jax.random.key(0), jnp.zeros((1, 96, 96, 3))))
     assert count_params(shapes) - (1280 * 256 + 256) == 5_288_548 - 1_281_000
+
+
+@pytest.mark.parametrize("k,stride,pad,transpose", [(5, 1, (2, 2), False), (1, 1, (0, 0), False),
+                                                   (3, 2, (1, 1), False), (4, 2, (2, 2), True)])
+def test_conv1d_gemm_equals_flax_conv(k, stride, pad, transpose):
+    # the UNet's GEMM convolutions compute what nn.Conv / nn.ConvTranspose compute, with the
+    # same parameters (shipped weights trained with flax's convolutions load unchanged)
+    x = jax.random.normal(jax.random.key(1), (3, 2, 8, 6))
+    ours = Conv1D(7, k, stride=stride, padding=pad, transpose=transpose)
+    theirs = (nn.ConvTranspose(7, (k,), strides=(stride,), padding=(pad,)) if transpose
+              else nn.Conv(7, (k,), strides=(stride,), padding=(pad,)))
+    params = jit_fast_compile(theirs.init)(jax.random.key(2), x)
+    params = _perturb(params, jax.random.key(3), 0.1)  # a non-zero bias too
+    assert jax.tree.map(jnp.shape, jit_fast_compile(ours.init)(jax.random.key(2), x)) == jax.tree.map(jnp.shape, params)
+    want = jit_fast_compile(theirs.apply)(params, x)
+    got = jit_fast_compile(ours.apply)(params, x)
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
 def test_unet_shapes_and_time_broadcast():

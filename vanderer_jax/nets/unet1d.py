@@ -6,6 +6,11 @@ concat(time emb, global cond). Residual blocks: Conv1d -> GroupNorm -> Mish twic
 scale if `cond_predict_scale`) after the first, 1x1 residual conv when channels change. Down: two
 residual blocks per level + stride-2 conv (not at the last level); mid: two blocks; up: concat skip,
 two blocks, ConvTranspose1d(4, 2, 1); final Conv1dBlock + 1x1 conv.
+
+Every convolution is `Conv1D`: the same parameters as flax's `nn.Conv` / `nn.ConvTranspose`
+(so weights are interchangeable), computed as one GEMM over the k shifted copies of the input
+(im2col). The sequences are 8-16 long and the channels 32-256: XLA's CPU convolution ran the
+cpu preset's DP sampling in 123 ms, the GEMM form in 54 ms (benchmarks/NOTES.md, session 7).
 """
 
 from __future__ import annotations
@@ -18,6 +23,38 @@ import flax.linen as nn
 from vanderer_jax.nets.layers import dp_sinusoidal_embedding, group_norm, mish
 
 
+class Conv1D(nn.Module):
+    """1-D convolution over axis -2 of (..., L, C_in), as `nn.Conv(features, (k,), strides=(s,),
+    padding=((lo, hi),))` computes it, or with `transpose=True` as `nn.ConvTranspose` (the input
+    dilated by the stride, the kernel not flipped). Parameters `kernel` (k, C_in, features) and
+    `bias` (features,), initialised as flax's."""
+
+    features: int
+    kernel_size: int
+    stride: int = 1
+    padding: tuple[int, int] = (0, 0)
+    transpose: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        k, s = self.kernel_size, self.stride
+        cin = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, cin, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        if self.transpose and s > 1:  # lhs dilation: s - 1 zeros between the samples
+            length = x.shape[-2]
+            xd = jnp.zeros((*x.shape[:-2], (length - 1) * s + 1, cin), x.dtype)
+            x, s = xd.at[..., ::s, :].set(x), 1
+        pad = [(0, 0)] * (x.ndim - 2) + [tuple(self.padding), (0, 0)]
+        xp = jnp.pad(x, pad) if any(self.padding) else x
+        out_len = (xp.shape[-2] - k) // s + 1
+        if k == 1 and s == 1:
+            cols = xp
+        else:
+            cols = jnp.concatenate([xp[..., i:i + s * (out_len - 1) + 1:s, :] for i in range(k)], axis=-1)
+        return cols @ kernel.reshape(k * cin, self.features) + bias
+
+
 class Conv1dBlock(nn.Module):
     features: int
     kernel_size: int
@@ -26,7 +63,7 @@ class Conv1dBlock(nn.Module):
     @nn.compact
     def __call__(self, x):
         p = self.kernel_size // 2
-        x = nn.Conv(self.features, (self.kernel_size,), padding=((p, p),), name="conv")(x)
+        x = Conv1D(self.features, self.kernel_size, padding=(p, p), name="conv")(x)
         x = group_norm(self.features, self.n_groups, spatial_dims=1, name="norm")(x)
         return mish(x)
 
@@ -49,7 +86,7 @@ class ConditionalResidualBlock1D(nn.Module):
             out = out + film
         out = Conv1dBlock(self.features, self.kernel_size, self.n_groups, name="block1")(out)
         if x.shape[-1] != self.features:
-            x = nn.Conv(self.features, (1,), name="residual_conv")(x)
+            x = Conv1D(self.features, 1, name="residual_conv")(x)
         return out + x
 
 
@@ -82,7 +119,7 @@ class ConditionalUnet1D(nn.Module):
             x = res(d, f"down{i}_res1")(x, cond)
             skips.append(x)
             if i < len(dims) - 1:
-                x = nn.Conv(d, (3,), strides=(2,), padding=((1, 1),), name=f"down{i}_downsample")(x)
+                x = Conv1D(d, 3, stride=2, padding=(1, 1), name=f"down{i}_downsample")(x)
         x = res(dims[-1], "mid0")(x, cond)
         x = res(dims[-1], "mid1")(x, cond)
         # up levels: for (dim_in, dim_out) in reversed(in_out[1:]) -> blocks to dim_in, then upsample
@@ -91,10 +128,9 @@ class ConditionalUnet1D(nn.Module):
             x = res(dims[i - 1], f"up{j}_res0")(x, cond)
             x = res(dims[i - 1], f"up{j}_res1")(x, cond)
             # torch ConvTranspose1d(k=4, s=2, p=1) == lhs-dilated conv with padding k-1-p = 2
-            x = nn.ConvTranspose(dims[i - 1], (4,), strides=(2,), padding=((2, 2),),
-                                 name=f"up{j}_upsample")(x)
+            x = Conv1D(dims[i - 1], 4, stride=2, padding=(2, 2), transpose=True, name=f"up{j}_upsample")(x)
         x = Conv1dBlock(dims[0], self.kernel_size, self.n_groups, name="final_block")(x)
-        return nn.Conv(self.input_dim, (1,), name="final_conv")(x)
+        return Conv1D(self.input_dim, 1, name="final_conv")(x)
 
 
 def unet_from_config(cfg, input_dim: int = 2) -> ConditionalUnet1D:

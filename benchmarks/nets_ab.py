@@ -1,15 +1,19 @@
-"""A/B timing of the nets' attention: this checkout's `vanderer_jax.nets.layers.attend` /
-`attend_parts` against those of an older copy of `layers.py`, in one process, calls interleaved
-(order flipped every round), so that a noisy or throttled machine slows both alike. Times the
-world-model rollout of one guided step and the whole guided step (cpu preset by default, shipped
-weights), and checks that the two agree: max |new - old| of the imagined latents and of the
-novelty scores, and whether the executed candidate is the same.
+"""A/B timing of the nets' building blocks: this checkout's attention (`nets/layers.py`'s
+`attend` / `attend_parts`) and / or UNet (`nets/unet1d.py`) against older copies of those
+files, in one process, calls interleaved (order flipped every round), so that a noisy or
+throttled machine slows both alike. Times the world-model rollout, the DP sampling and the whole
+guided step (cpu preset by default, shipped weights), and checks that the two agree: max
+|new - old| of the imagined latents, of the sampled waypoints and of the novelty scores, and
+whether the candidates' novelty ranking is the same.
 
     git show <rev>:vanderer_jax/nets/layers.py > /tmp/layers_old.py
-    python benchmarks/attention_ab.py --old /tmp/layers_old.py --rounds 20
+    git show <rev>:vanderer_jax/nets/unet1d.py > /tmp/unet1d_old.py
+    python benchmarks/nets_ab.py --old-layers /tmp/layers_old.py --rounds 20
+    python benchmarks/nets_ab.py --old-unet /tmp/unet1d_old.py --rounds 20
 
-The old functions are swapped in by patching the module attributes the nets call (`layers.attend`,
-`cdit.attend`, `cdit.attend_parts`) while each variant is traced; each variant is compiled once.
+The old code is swapped in by patching the module attributes the nets call (`layers.attend`,
+`cdit.attend`, `cdit.attend_parts`; `policy.unet_from_config`) while each variant is traced;
+each variant is compiled once.
 """
 
 from __future__ import annotations
@@ -29,39 +33,41 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from vanderer_jax import guidance, pretrained  # noqa: E402
+from vanderer_jax import guidance, policy, pretrained  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
 from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
 from vanderer_jax.nets import cdit, layers  # noqa: E402
 
-_PATCHED = ((layers, "attend"), (layers, "attend_parts"), (cdit, "attend"), (cdit, "attend_parts"))
+# (module the nets look the name up in, name) -> the old file's attribute of that name
+_ATTENTION = ((layers, "attend"), (layers, "attend_parts"), (cdit, "attend"), (cdit, "attend_parts"))
+_UNET = ((policy, "unet_from_config"),)
 
 
 @contextlib.contextmanager
-def attention_from(module):
-    """The nets call `module`'s attend / attend_parts while this is active (None: this checkout's)."""
-    saved = [getattr(m, n) for m, n in _PATCHED]
+def patched(pairs):
+    """[(where, name, value)]: the nets see these while this is active."""
+    saved = [getattr(m, n) for m, n, _ in pairs]
     try:
-        if module is not None:
-            for m, n in _PATCHED:
-                setattr(m, n, getattr(module, n))
+        for m, n, v in pairs:
+            setattr(m, n, v)
         yield
     finally:
-        for (m, n), f in zip(_PATCHED, saved):
+        for (m, n, _), f in zip(pairs, saved):
             setattr(m, n, f)
 
 
-def _load(path):
-    spec = importlib.util.spec_from_file_location("layers_old", path)
+def _load(path, name):
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["layers_old"] = mod  # flax's dataclass transform looks the module up
+    sys.modules[name] = mod  # flax's dataclass transform looks the module up
     spec.loader.exec_module(mod)
     return mod
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--old", required=True, help="path of the older nets/layers.py")
+    p.add_argument("--old-layers", default=None, help="path of an older nets/layers.py (its attention)")
+    p.add_argument("--old-unet", default=None, help="path of an older nets/unet1d.py")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--random-weights", action="store_true",
@@ -69,9 +75,16 @@ def main(argv=None):
                         "zero-initialised gates would make a fresh CDiT's attention irrelevant)")
     p.add_argument("--out", default=None, help="JSON path (default: none)")
     a = p.parse_args(argv)
-    if not os.path.exists(a.old):
-        raise SystemExit(f"--old {a.old}: no such file")
-    old = _load(a.old)
+    if not (a.old_layers or a.old_unet):
+        raise SystemExit("give --old-layers and / or --old-unet")
+    old = []
+    for flag, path, pairs in (("--old-layers", a.old_layers, _ATTENTION), ("--old-unet", a.old_unet, _UNET)):
+        if path is None:
+            continue
+        if not os.path.exists(path):
+            raise SystemExit(f"{flag} {path}: no such file")
+        mod = _load(path, f"old_{os.path.basename(path).removesuffix('.py')}")
+        old += [(m, n, getattr(mod, n)) for m, n in pairs]
 
     cfg = get_preset(a.preset).replace(guidance={"variance_threshold": 0.0})
     if a.random_weights:
@@ -90,18 +103,27 @@ def main(argv=None):
     def wm(p_, z, w, k):
         return guidance.imagine_final_latents(p_, cfg, z, w, k)
 
+    c_t = jax.jit(lambda p_, z: policy.encode_context(p_.policy, cfg.policy, z))(params, latents)
+    chain = jax.random.normal(key, (cfg.policy.num_diffusion_steps, n, cfg.policy.horizon, 2))
+    noise = jax.random.normal(key, (n, cfg.policy.action_dim))
+
+    def dp(p_, c, x, ch):
+        return guidance.noise_to_waypoints(p_, cfg, c, x, ch)
+
     step = guidance.make_guided_step(cfg)  # not donating: the same memory is passed every call
     # a memory with context and database: a few calls of the step itself
     for i in range(6):
         _, mem, _ = step(params, frames[i % len(frames)], mem, jax.random.fold_in(key, i))
 
     fns, outs = {}, {}
-    for name, mod in (("old", old), ("new", None)):
+    args = {"wm": (params, latents, wps, key), "dp": (params, c_t, noise, chain),
+            "step": (params, step_frames, mem, key)}
+    for name, swap in (("old", old), ("new", [])):
         jax.clear_caches()  # jit's trace caches would hand the second variant the first one's jaxprs
-        with attention_from(mod):
-            fns[name, "wm"] = jax.jit(lambda *x: wm(*x)).lower(params, latents, wps, key).compile()
-            fns[name, "step"] = guidance.make_guided_step(cfg).lower(params, step_frames, mem, key).compile()
-    args = {"wm": (params, latents, wps, key), "step": (params, step_frames, mem, key)}
+        with patched(swap):
+            fns[name, "wm"] = jax.jit(lambda *x: wm(*x)).lower(*args["wm"]).compile()
+            fns[name, "dp"] = jax.jit(lambda *x: dp(*x)).lower(*args["dp"]).compile()
+            fns[name, "step"] = guidance.make_guided_step(cfg).lower(*args["step"]).compile()
     for (name, part), f in fns.items():
         outs[name, part] = jax.device_get(f(*args[part]))
     steal0 = cpu_steal_s()
@@ -121,13 +143,15 @@ def main(argv=None):
     print(f"device {machine_name()}, preset {a.preset}, {'random' if a.random_weights else 'shipped'} weights, "
           f"{a.rounds} rounds")
     summary = {}
-    for part in ("wm", "step"):
+    for part in ("wm", "dp", "step"):
         med = {v: float(np.median(wall[v, part])) for v in ("old", "new")}
         paired = float(np.median(np.asarray(wall["new", part]) / np.asarray(wall["old", part])))
         summary[part] = {"median_ms": med, "p90_ms": {v: float(np.percentile(wall[v, part], 90)) for v in ("old", "new")},
                          "paired_ratio": paired}
         print(f"  {part:5s} old median {med['old']:7.1f} ms  new {med['new']:7.1f} ms  paired ratio {paired:.3f}")
     print(f"  imagined latents: max |new - old| {lat_diff:.2e} (max |old| {lat_scale:.2f})")
+    wp_diff = float(np.max(np.abs(outs["new", "dp"] - outs["old", "dp"])))
+    print(f"  DP waypoints: max |new - old| {wp_diff:.2e} m (max |old| {float(np.max(np.abs(outs['old', 'dp']))):.1f} m)")
     nov_diff = float(np.max(np.abs(info["novelty"][0] - info["novelty"][1])))
     rank_same = bool(np.array_equal(np.argsort(info["novelty"][0]), np.argsort(info["novelty"][1])))
     print(f"  step novelty: max |new - old| {nov_diff:.2e} (max {float(np.max(np.abs(info['novelty'][0]))):.3f}); "
@@ -136,7 +160,7 @@ def main(argv=None):
         print(f"  CPU time stolen by the VM's host during the timed rounds: {steal:.1f} s")
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump({"machine": machine_name(), "args": vars(a), "summary": summary, "latent_max_abs_diff": lat_diff,
+            json.dump({"machine": machine_name(), "args": vars(a), "summary": summary, "latent_max_abs_diff": lat_diff, "waypoint_max_abs_diff_m": wp_diff,
                        "novelty_max_abs_diff": nov_diff, "same_ranking": rank_same,
                        "cpu_steal_s": steal, "wall_ms": {f"{k[0]}/{k[1]}": v for k, v in wall.items()}}, fh)
         print(f"wrote {a.out}")
