@@ -322,7 +322,8 @@ def _cpu() -> Preset:
     # 1.15-1.23 s on session 5's slower VM (everything 2.4x slower, benchmarks/NOTES.md), and
     # 0.94-1.02 s there with the unrolled rollout (unroll=True below), 939 ms in session 6 with
     # matching from the GEMM's minima, measured with 0 s of CPU stolen by the VM's host; 919 ms
-    # in session 7 with attention laid out for the CPU (world model 361 ms);
+    # in session 7 with attention laid out for the CPU (world model 361 ms), 764 ms with the UNet's
+    # convolutions as GEMMs (DP sampling 54 ms);
     # the shipped weights are this preset's, and Table I (README) was run with it.
     return Preset(
         name="cpu",
