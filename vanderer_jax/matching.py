@@ -622,8 +622,8 @@ def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride
         tile_ids = jnp.arange(n_cb * n_ch, dtype=jnp.int32)  # tile t = candidate block * n_ch + entry chunk
         if cost == "unmatched_far":
             # the tiles give NN distances only; the top-k means of all N x M pairs are then one
-            # batched bisection (inside the tiles it was one small loop per tile: 512 tiles x 31
-            # rounds at the cpu preset's sizes, loop overhead dominating)
+            # batched bisection, not one small 31-round loop per tile (512 tiles at the cpu
+            # preset's sizes; 3 % faster on the 2-core CPU, benchmarks/NOTES.md session 7)
             d, ok = lax.map(lambda t: _tile_nn_dists(qp[t // n_ch], qc[t // n_ch], pdb, t % n_ch * E, E), tile_ids)
             costs = jnp.where(untile(ok), _top_k_means(untile(d), top_k), jnp.nan).astype(q.dtype)
         else:
