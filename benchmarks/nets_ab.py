@@ -115,7 +115,7 @@ def main(argv=None):
     for i in range(6):
         _, mem, _ = step(params, frames[i % len(frames)], mem, jax.random.fold_in(key, i))
 
-    fns, outs = {}, {}
+    fns = {}
     args = {"wm": (params, latents, wps, key), "dp": (params, c_t, noise, chain),
             "step": (params, step_frames, mem, key)}
     for name, swap in (("old", old), ("new", [])):
@@ -124,8 +124,7 @@ def main(argv=None):
             fns[name, "wm"] = jax.jit(lambda *x: wm(*x)).lower(*args["wm"]).compile()
             fns[name, "dp"] = jax.jit(lambda *x: dp(*x)).lower(*args["dp"]).compile()
             fns[name, "step"] = guidance.make_guided_step(cfg).lower(*args["step"]).compile()
-    for (name, part), f in fns.items():
-        outs[name, part] = jax.device_get(f(*args[part]))
+    outs = {k: jax.device_get(f(*args[k[1]])) for k, f in fns.items()}
     steal0 = cpu_steal_s()
     wall = {k: [] for k in fns}
     for r in range(a.rounds):
@@ -138,8 +137,7 @@ def main(argv=None):
 
     lat_diff = float(np.max(np.abs(outs["new", "wm"] - outs["old", "wm"])))
     lat_scale = float(np.max(np.abs(outs["old", "wm"])))
-    so, sn = outs["old", "step"][2], outs["new", "step"][2]  # StepInfo
-    info = {"novelty": (np.asarray(so.novelty), np.asarray(sn.novelty))}
+    nov_old, nov_new = (np.asarray(outs[v, "step"][2].novelty) for v in ("old", "new"))  # StepInfo
     print(f"device {machine_name()}, preset {a.preset}, {'random' if a.random_weights else 'shipped'} weights, "
           f"{a.rounds} rounds")
     summary = {}
@@ -152,9 +150,9 @@ def main(argv=None):
     print(f"  imagined latents: max |new - old| {lat_diff:.2e} (max |old| {lat_scale:.2f})")
     wp_diff = float(np.max(np.abs(outs["new", "dp"] - outs["old", "dp"])))
     print(f"  DP waypoints: max |new - old| {wp_diff:.2e} m (max |old| {float(np.max(np.abs(outs['old', 'dp']))):.1f} m)")
-    nov_diff = float(np.max(np.abs(info["novelty"][0] - info["novelty"][1])))
-    rank_same = bool(np.array_equal(np.argsort(info["novelty"][0]), np.argsort(info["novelty"][1])))
-    print(f"  step novelty: max |new - old| {nov_diff:.2e} (max {float(np.max(np.abs(info['novelty'][0]))):.3f}); "
+    nov_diff = float(np.max(np.abs(nov_new - nov_old)))
+    rank_same = bool(np.array_equal(np.argsort(nov_old), np.argsort(nov_new)))
+    print(f"  step novelty: max |new - old| {nov_diff:.2e} (max {float(np.max(np.abs(nov_old))):.3f}); "
           f"same ranking {rank_same}")
     if steal is not None:
         print(f"  CPU time stolen by the VM's host during the timed rounds: {steal:.1f} s")

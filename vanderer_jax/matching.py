@@ -531,11 +531,9 @@ def _top_k_means(d, k: int):
 def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride: int):
     """Costs (nc, E) of nc queries q (nc, P, c) (a: the same, centred) against entries
     e0 .. e0+E-1: both nearest-neighbour searches as GEMMs over all E entries at once."""
-    M, h, w, c = pdb.entries.shape
+    _, h, w, c = pdb.entries.shape
     nc = q.shape[0]
     P = Q = h * w
-    hi = lax.Precision.HIGHEST
-    dims = (((1,), (1,)), ((), ()))
     if cost == "unmatched_far":
         nn_d, ok = _tile_nn_dists(q, a, pdb, e0, E)
         return jnp.where(ok, _top_k_means(nn_d, top_k), jnp.nan).astype(q.dtype)
@@ -545,7 +543,8 @@ def _tile(q, a, pdb: PreparedDatabase, e0, E: int, top_k: int, cost: str, stride
     # entry -> query: argmin_i |a_i|^2 - 2 a_i.b_j (|b_j|^2 is constant), laid out (nc, P, E*Q)
     acol = jnp.concatenate([aa, -2.0 * af], -1)
     nn_ab = jnp.minimum(_argmin_axis1(s_row, w), Q - 1).reshape(E, nc, P).transpose(1, 0, 2)
-    s_col = lax.dot_general(acol, bcol, dims, precision=hi).reshape(nc, P, E * Q)
+    s_col = lax.dot_general(acol, bcol, (((1,), (1,)), ((), ())),
+                            precision=lax.Precision.HIGHEST).reshape(nc, P, E * Q)
     nn_ba = jnp.minimum(_argmin_axis1(s_col, w), P - 1).reshape(nc, E, Q)
     ent = lax.dynamic_slice_in_dim(pdb.entries, e0, E).reshape(E, Q, c)
 
