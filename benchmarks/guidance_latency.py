@@ -96,10 +96,13 @@ def full_memory(params, cfg, key):
     mem = guidance.init_memory(params, cfg)
     k1, k2 = jax.random.split(key)
     db = jax.random.normal(k1, mem.database.shape)
-    if mem.context.dtype == jnp.uint8:
-        ctx = jax.random.randint(k2, mem.context.shape, 0, 256).astype(jnp.uint8)
-    else:
-        ctx = jax.random.normal(k2, mem.context.shape)
+    def fill(x, k):  # raw frames (NoMaD) or latents; vanderer_nomad carries both
+        if x.dtype == jnp.uint8:
+            return jax.random.randint(k, x.shape, 0, 256).astype(jnp.uint8)
+        return jax.random.normal(k, x.shape)
+
+    leaves, tree = jax.tree.flatten(mem.context)
+    ctx = jax.tree.unflatten(tree, [fill(x, k) for x, k in zip(leaves, jax.random.split(k2, len(leaves)))])
     return mem._replace(database=db, valid=jnp.ones_like(mem.valid), context=ctx,
                         has_context=jnp.ones((), bool))
 

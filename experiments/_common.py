@@ -20,6 +20,7 @@ CALLS = {"town01": 300, "town02": 200, "town03": 400, "town04": 400, "town05": 4
 LABELS = {
     "nomad": "NoMaD", "rnd": "DP-RND", "random": "NoMaD*", "greedy": "greedy (w/o guidance)",
     "vanderer": "VANDERER", "no_frm": "w/o FRM", "no_dp": "w/o DP", "grad": "gradient guidance",
+    "vanderer_nomad": "VANDERER on NoMaD's policy (extra)",
     "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
 }
 HERE = os.path.dirname(os.path.abspath(__file__))

@@ -14,6 +14,8 @@ import numpy as np
 
 METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None), ("vanderer", "paper")]
 ORACLES = [("oracle_wm", None), ("oracle_novelty", None)]
+# not in the paper: does guidance help a better policy? VANDERER's CEM + VCM over NoMaD's noise
+EXTRAS = [("vanderer_nomad", None)]
 
 
 def table(results, methods, towns):
@@ -57,13 +59,15 @@ def paired_table(results, methods, towns, ref=("random", None)):
 if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--oracles", action="store_true", help="add the two diagnostic oracle rows")
+    p.add_argument("--extras", action="store_true",
+                   help="add the rows not in the paper (VANDERER's guidance on NoMaD's policy)")
     p.add_argument("--only", default=None,
                    help="run only these rows, e.g. 'rnd,vanderer,vanderer:paper' (the table still "
                         "shows every row from the finished runs)")
     args = p.parse_args()
-    methods = METHODS + (ORACLES if args.oracles else [])
+    methods = METHODS + (ORACLES if args.oracles else []) + (EXTRAS if args.extras else [])
     if args.only:
-        keys = {f"{m}:{c}" if c else m: (m, c) for m, c in METHODS + ORACLES}
+        keys = {f"{m}:{c}" if c else m: (m, c) for m, c in METHODS + ORACLES + EXTRAS}
         unknown = [k for k in args.only.split(",") if k not in keys]
         if unknown:
             raise SystemExit(f"--only: unknown rows {unknown}; choose from {sorted(keys)}")
@@ -72,4 +76,5 @@ if __name__ == "__main__":
     res = sweep(args, methods)
     towns = args.towns.split(",")
     write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"),
-               table(res, methods, towns) + "\n" + paired_table(res, methods, towns))
+               table(res, methods, towns) + "\n" + paired_table(res, methods, towns)
+               + ("\n" + paired_table(res, EXTRAS, towns, ref=("nomad", None)) if args.extras else ""))

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vanderer_jax import guidance, pretrained
+from vanderer_jax import cem, guidance, policy, pretrained
 from vanderer_jax.config import get_preset
 
 TINY = get_preset("tiny")
@@ -33,7 +33,7 @@ def _run(params, cfg, calls, key):
 
 
 @pytest.mark.parametrize("strategy", ["vanderer", "greedy", "random", "rnd", "no_frm", "no_dp",
-                                      "nomad", "grad"])
+                                      "nomad", "grad", "vanderer_nomad"])
 def test_every_strategy_runs(params, strategy):
     cfg = TINY.replace(guidance={"strategy": strategy, "variance_threshold": 0.0})
     outs, memory = _run(params, cfg, 3, jax.random.key(1))
@@ -174,6 +174,39 @@ def test_latent_cache_nomad_keeps_raw_frames(params):
         np.testing.assert_allclose(np.asarray(wc), np.asarray(wf), rtol=1e-4, atol=1e-4)
     assert m_cached.context.dtype == jnp.uint8
     np.testing.assert_array_equal(np.asarray(m_cached.context), np.asarray(outs[-1][4]))
+
+
+def test_vanderer_nomad_searches_nomads_noise(params):
+    """vanderer_nomad's candidates are the NoMaD policy's denoising of the CEM's noises (not our
+    policy's): re-derived here from the step's key schedule for the first call (CEM at N(0, I));
+    and its latent cache carries both NoMaD's raw frames and the VAE latents."""
+    cfg = TINY.replace(guidance={"strategy": "vanderer_nomad", "variance_threshold": 0.0, "cem_iters": 1})
+    frames = _frames(jax.random.key(5), cfg)
+    key = jax.random.key(6)
+    memory = guidance.init_memory(params, cfg)
+    _, memory, info = guidance.make_guided_step(cfg)(params, frames, memory, key)
+    k_chain, k_iter, *_ = jax.random.split(key, 5)
+    k_s, _ = jax.random.split(jax.random.split(k_iter, 1)[0])
+    n, h, steps = cfg.guidance.num_candidates, cfg.nomad.horizon, cfg.nomad.num_diffusion_steps
+    flat = cem.sample(cem.init(2 * h), k_s, n)
+    chain = jax.random.normal(k_chain, (steps, n, h, 2))
+    c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
+    want = guidance.nomad_noise_to_waypoints(params, cfg, c_t, flat, chain)
+    np.testing.assert_allclose(np.asarray(info.candidates), np.asarray(want), rtol=1e-5, atol=1e-5)
+    ours = guidance.noise_to_waypoints(params, cfg, policy.encode_context(
+        params.policy, cfg.policy, guidance.encode_frames(params, cfg, frames)), flat, chain)
+    assert float(jnp.max(jnp.abs(ours - want))) > 1e-3  # the test can tell the two policies apart
+    assert bool(jnp.all(jnp.isfinite(info.novelty)))  # the database held the current view
+
+    outs, _, m_cached = _window_runs(params, cfg, 3, jax.random.key(13))
+    for wf, _, wc, _, _ in outs:
+        np.testing.assert_allclose(np.asarray(wc), np.asarray(wf), rtol=1e-4, atol=1e-4)
+    raw, lat = m_cached.context
+    np.testing.assert_array_equal(np.asarray(raw), np.asarray(outs[-1][4]))
+    np.testing.assert_allclose(np.asarray(lat), np.asarray(guidance.encode_frames(params, cfg, outs[-1][4])),
+                               rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="vanderer_nomad"):
+        guidance.init_memory(params, cfg.replace(nomad={"context_frames": 3}))
 
 
 def test_no_recompiles_across_calls_and_memory_is_donated(params):

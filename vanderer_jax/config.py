@@ -21,6 +21,7 @@ STRATEGIES = (
     "no_dp",  # ablation: Gaussian action candidates + CEM over actions
     "nomad",  # NoMaD baseline: EfficientNet policy, first of 8 samples
     "grad",  # gradient ascent on novelty w.r.t. the noise mean (differentiable variant)
+    "vanderer_nomad",  # extra: VANDERER's CEM + VCM over the NoMaD policy's initial noise
     "oracle_wm",  # diagnostic: candidates' futures rendered by the simulator, not predicted
     "oracle_novelty",  # diagnostic: candidates scored by true geometric novelty
 )

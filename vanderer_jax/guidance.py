@@ -18,6 +18,8 @@ The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share thi
   no_dp      Gaussian action candidates in normalised action space + CEM over actions
   nomad      the EfficientNet NoMaD policy on raw frames, first of `nomad_samples` samples
   grad       gradient ascent on a smooth novelty w.r.t. the noise mean, through DP, WM and VCM
+  vanderer_nomad  vanderer with NoMaD's policy (raw frames, EfficientNet) in place of ours: CEM
+             over NoMaD's initial noise; the world model and the VCM still work on VAE latents
   oracle_wm  DIAGNOSTIC (privileged): as vanderer, but each candidate's future view is rendered by
              the simulator at the candidate's planned end pose, then VAE-encoded
   oracle_novelty  DIAGNOSTIC (privileged): as vanderer, but candidates are scored by geometric
@@ -36,7 +38,8 @@ Latent cache. `frames` may be either
              (`memory.has_context` False) it fills the whole window, as the drivers' first-frame
              padding did. This saves T VAE encodes per call; the drivers use it.
 The choice is static (by `frames.ndim`), so each form compiles once. NoMaD works on raw frames:
-for it `memory.context` holds the (T+1, S, S, 3) uint8 frames instead of latents.
+for it `memory.context` holds the (T+1, S, S, 3) uint8 frames instead of latents, and for
+vanderer_nomad, which needs both, the pair (frames, latents).
 """
 
 from __future__ import annotations
@@ -80,7 +83,8 @@ class Memory(NamedTuple):
     visited: Any = None  # oracle_novelty: (V, 2) visited positions ring buffer (None otherwise)
     visited_valid: Any = None  # (V,) bool
     # Latent cache: the context window of the last call, oldest first, the current view last.
-    # (T+1, h, w, c) float32 VAE latents; nomad: (T+1, S, S, 3) uint8 raw frames.
+    # (T+1, h, w, c) float32 VAE latents; nomad: (T+1, S, S, 3) uint8 raw frames;
+    # vanderer_nomad: the pair (raw frames, latents).
     context: Any = None
     has_context: Any = None  # () bool: `context` holds real frames (False until the first call)
 
@@ -97,6 +101,20 @@ class StepInfo(NamedTuple):
 
 def _num_candidates(cfg: Preset) -> int:
     return cfg.guidance.nomad_samples if cfg.guidance.strategy == "nomad" else cfg.guidance.num_candidates
+
+
+def _denoiser_config(cfg: Preset):
+    """The config of the diffusion policy whose noise the strategy searches over."""
+    if cfg.guidance.strategy != "vanderer_nomad":
+        return cfg.policy
+    n, p = cfg.nomad, cfg.policy
+    # the world model is trained on our policy's horizon and context window
+    # (and both nets see the same frames)
+    mine, theirs = (p.horizon, p.context_frames, cfg.vae.image_size), (n.horizon, n.context_frames, n.image_size)
+    if mine != theirs:
+        raise ValueError("strategy 'vanderer_nomad' needs nomad's (horizon, context_frames, image_size) "
+                         f"to equal (policy.horizon, policy.context_frames, vae.image_size): {theirs} vs {mine}")
+    return n
 
 
 def _rnd_optimizer(cfg: Preset):
@@ -119,11 +137,10 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         visited = jnp.zeros((g.visited_capacity, 2), jnp.float32)
         visited_valid = jnp.zeros((g.visited_capacity,), bool)
     t1 = cfg.policy.context_frames
-    if g.strategy == "nomad":
-        s = cfg.nomad.image_size
-        context = jnp.zeros((cfg.nomad.context_frames, s, s, 3), jnp.uint8)
-    else:
-        context = jnp.zeros((t1, *latent_shape), jnp.float32)
+    s = cfg.nomad.image_size
+    raw = jnp.zeros((cfg.nomad.context_frames, s, s, 3), jnp.uint8)
+    lat = jnp.zeros((t1, *latent_shape), jnp.float32)
+    context = {"nomad": raw, "vanderer_nomad": (raw, lat)}.get(g.strategy, lat)
     return Memory(
         visited=visited,
         visited_valid=visited_valid,
@@ -132,7 +149,7 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
         valid=jnp.zeros((g.db_capacity,), bool),
         insert_at=jnp.zeros((), jnp.int32),
-        cem=cem.init(p.action_dim),
+        cem=cem.init(_denoiser_config(cfg).horizon * 2),
         calls=jnp.zeros((), jnp.int32),
         rnd_predictor=pred,
         rnd_opt=opt,
@@ -198,6 +215,14 @@ def noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
     x_T = noise_flat.reshape(n, cfg.policy.horizon, 2)
     actions = policy.denoise_actions(params.policy, cfg.policy, c_t, x_T, chain_noise)
     return policy.deltas_to_waypoints(policy.unnormalize_deltas(actions, cfg.policy), cfg.policy)
+
+
+def nomad_noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
+    """vanderer_nomad: (N, 2H) initial noises -> (N, H, 2) waypoints of the NoMaD policy."""
+    n = noise_flat.shape[0]
+    x_T = noise_flat.reshape(n, cfg.nomad.horizon, 2)
+    actions = policy.denoise_actions_nomad(params.nomad, cfg.nomad, c_t, x_T, chain_noise)
+    return policy.deltas_to_waypoints(policy.unnormalize_deltas(actions, cfg.nomad), cfg.nomad)
 
 
 def actions_to_waypoints(cfg: Preset, actions_flat):
@@ -335,21 +360,30 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         memory = memory._replace(calls=memory.calls + 1)
         return cands[0], memory, info
 
-    latents, memory = context_latents(params, cfg, frames, memory)
+    dp = _denoiser_config(cfg)
+    if strategy == "vanderer_nomad":
+        raw, m_raw = context_frames_raw(frames, memory._replace(context=memory.context[0]))
+        latents, m_lat = context_latents(params, cfg, frames, memory._replace(context=memory.context[1]))
+        memory = m_lat._replace(context=(m_raw.context, m_lat.context))
+        c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, raw)
+    else:
+        latents, memory = context_latents(params, cfg, frames, memory)
+        c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
     memory = _insert(memory, cfg, latents[-1])  # the current view is "visited" from now on
     if strategy == "oracle_novelty":
         slot = memory.calls % g.visited_capacity
         memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
                                  visited_valid=memory.visited_valid.at[slot].set(True))
-    c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
     # Common random numbers: one fixed chain of per-step noises per candidate slot.
-    chain = jax.random.normal(k_chain, (pc.num_diffusion_steps, n, h_steps, 2))
+    chain = jax.random.normal(k_chain, (dp.num_diffusion_steps, n, h_steps, 2))
 
     def propose(flat, chain_noise=None):
         if strategy == "no_dp":
             return actions_to_waypoints(cfg, flat)
         if chain_noise is None:
             chain_noise = chain[:, : flat.shape[0]]
+        if strategy == "vanderer_nomad":
+            return nomad_noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
         return noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
 
     def evaluate(waypoints, k):
@@ -396,7 +430,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
                         nonfinite=nonfinite, spread=candidate_spread(cands))
         return cands[chosen], memory._replace(calls=memory.calls + 1), info
 
-    # --- persistent-distribution strategies: vanderer, no_frm, no_dp, grad
+    # --- persistent-distribution strategies: vanderer, vanderer_nomad, no_frm, no_dp, grad
     state = memory.cem
 
     if strategy == "grad":
@@ -443,7 +477,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     scores, cands, guided, nonfinite = iter_info
     final_flat = cem.sample(state, k_final, 1)
     # the executed sample uses its own chain noise, drawn from the same common-noise family
-    wp = propose(final_flat, jax.random.normal(k_final_chain, (pc.num_diffusion_steps, 1, h_steps, 2)))
+    wp = propose(final_flat, jax.random.normal(k_final_chain, (dp.num_diffusion_steps, 1, h_steps, 2)))
     calls = memory.calls + 1
     reset = (calls % g.reset_period) == 0
     state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)

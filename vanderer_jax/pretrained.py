@@ -27,6 +27,7 @@ NEEDS = {
     "no_dp": ("world_model",),
     "random": ("policy",),
     "nomad": ("nomad",),
+    "vanderer_nomad": ("nomad", "world_model"),
     "oracle_wm": ("policy",),
     "oracle_novelty": ("policy",),
 }
