@@ -123,7 +123,7 @@ def _rnd_optimizer(cfg: Preset):
 
 def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
     """A fresh memory: empty database, N(0, I) distribution, zero calls."""
-    g, p = cfg.guidance, cfg.policy
+    g = cfg.guidance
     latent_shape = cfg.vae.latent_shape
     if g.strategy == "rnd":
         if params.rnd_predictor_init is None:
