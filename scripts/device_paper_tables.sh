@@ -10,9 +10,8 @@
 #   or, when the device time left is under ~22 min, ONE call that does both (shorter training,
 #   fewer rows):  carry [".whl"]  command: bash scripts/device_paper_tables.sh both
 #   here:    tar xzf <files_at>/runs_paper.tgz -C experiments/results/    # -> runs_paper/*.json
-#   size:    the tracked tree (50 MB) plus .whl (18 MB) is over the 64 MiB a call carries; the
-#            per-town cpu fine-tunes are not needed here, so move them aside for the call and back
-#            after it:  mkdir -p /tmp/hold && mv vanderer_jax/weights/policy_town0*.msgpack /tmp/hold/
+#   wheels:  from `bash scripts/device_wheels.sh` (12 MB), not ../shared/device/wheels.sh (18 MB):
+#            with the tracked tree (~48 MiB) only the slimmed ones fit the 64 MiB a call carries
 #            python experiments/table1.py --preset paper --report-only
 #
 # train: expert data in all towns (GPU collection), then the paper-size policy, NoMaD and world
