@@ -61,6 +61,9 @@ if __name__ == "__main__":
     p.add_argument("--oracles", action="store_true", help="add the two diagnostic oracle rows")
     p.add_argument("--extras", action="store_true",
                    help="add the rows not in the paper (VANDERER's guidance on NoMaD's policy)")
+    p.add_argument("--out", default=None,
+                   help="the markdown table's path (default experiments/results/table1_<preset>.md; give "
+                        "another with --runs for a second protocol, e.g. longer runs)")
     p.add_argument("--only", default=None,
                    help="run only these rows, e.g. 'rnd,vanderer,vanderer:paper' (the table still "
                         "shows every row from the finished runs)")
@@ -75,6 +78,6 @@ if __name__ == "__main__":
         args.report_only = True
     res = sweep(args, methods)
     towns = args.towns.split(",")
-    write_text(os.path.join(HERE, "results", f"table1_{args.preset}.md"),
+    write_text(args.out or os.path.join(HERE, "results", f"table1_{args.preset}.md"),
                table(res, methods, towns) + "\n" + paired_table(res, methods, towns)
                + ("\n" + paired_table(res, EXTRAS, towns, ref=("nomad", None)) if args.extras else ""))
