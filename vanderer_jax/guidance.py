@@ -149,7 +149,7 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
         valid=jnp.zeros((g.db_capacity,), bool),
         insert_at=jnp.zeros((), jnp.int32),
-        cem=cem.init(_denoiser_config(cfg).horizon * 2),
+        cem=cem.init(2 * _denoiser_config(cfg).horizon),
         calls=jnp.zeros((), jnp.int32),
         rnd_predictor=pred,
         rnd_opt=opt,
@@ -218,7 +218,7 @@ def noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
 
 
 def nomad_noise_to_waypoints(params, cfg: Preset, c_t, noise_flat, chain_noise):
-    """vanderer_nomad: (N, 2H) initial noises -> (N, H, 2) waypoints of the NoMaD policy."""
+    """(N, 2H) initial noises -> (N, H, 2) waypoints of the NoMaD policy (nomad, vanderer_nomad)."""
     n = noise_flat.shape[0]
     x_T = noise_flat.reshape(n, cfg.nomad.horizon, 2)
     actions = policy.denoise_actions_nomad(params.nomad, cfg.nomad, c_t, x_T, chain_noise)
@@ -338,21 +338,21 @@ def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
 
 def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,
                  env_state=None):
-    g, pc = cfg.guidance, cfg.policy
+    g = cfg.guidance
     strategy = g.strategy
     if strategy in ORACLES and (env is None or env_state is None):
         raise ValueError(f"strategy {strategy!r} is a privileged diagnostic: pass env= and env_state=")
     n = _num_candidates(cfg)
     k_chain, k_iter, k_final, k_wm, k_final_chain = jax.random.split(key, 5)
-    h_steps = pc.horizon
+    dp = _denoiser_config(cfg)  # the policy whose noise is searched (ours, or NoMaD's)
+    h_steps = dp.horizon
 
     if strategy == "nomad":
         frames, memory = context_frames_raw(frames, memory)
         c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
         x_T = jax.random.normal(k_final, (n, cfg.nomad.horizon, 2))
         chain = jax.random.normal(k_chain, (cfg.nomad.num_diffusion_steps, n, cfg.nomad.horizon, 2))
-        actions = policy.denoise_actions_nomad(params.nomad, cfg.nomad, c_t, x_T, chain)
-        cands = policy.deltas_to_waypoints(policy.unnormalize_deltas(actions, cfg.nomad), cfg.nomad)
+        cands = nomad_noise_to_waypoints(params, cfg, c_t, x_T.reshape(n, -1), chain)
         info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=cands,
                         chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
                         guided=jnp.array(False), nonfinite=jnp.array(False),
@@ -360,7 +360,6 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         memory = memory._replace(calls=memory.calls + 1)
         return cands[0], memory, info
 
-    dp = _denoiser_config(cfg)
     if strategy == "vanderer_nomad":
         raw, m_raw = context_frames_raw(frames, memory._replace(context=memory.context[0]))
         latents, m_lat = context_latents(params, cfg, frames, memory._replace(context=memory.context[1]))
@@ -405,7 +404,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         ok = jnp.all(jnp.isfinite(finals.reshape(finals.shape[0], -1)), axis=1)
         return jnp.where(ok, scores, jnp.nan)
 
-    base = cem.init(pc.action_dim)
+    base = cem.init(2 * h_steps)
     if strategy == "random":
         wp = propose(cem.sample(base, k_final, 1))
         info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=jnp.repeat(wp, n, 0),
