@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     val = ds.load_expert_data(args.data, split="val")
     log(f"data: {len(train)} train / {len(val)} val frames")
 
-    tmpl = pretrained.random_params(preset, jax.random.PRNGKey(0), "vanderer")
+    tmpl = pretrained.param_templates(preset, "vanderer")
     vae_params, vae_manifest = W.load_weights("vae", tmpl.vae, weights_dir=args.weights)
     vcfg = dataclasses.replace(preset.vae, scale_factor=float(vae_manifest["scale_factor"]))
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)

@@ -504,12 +504,12 @@ def unpack(src: str, dst: str, check: bool = True) -> list[str]:
         written.append(name)
     if check:
         preset = get_preset(man["preset"])
-        from vanderer_jax import pretrained  # noqa: F401  (templates)
+        from vanderer_jax import pretrained
         from vanderer_jax import weights as W
 
         vae_m = nets.get("vae")
         cfgs = {"policy": preset.policy, "nomad": preset.nomad, "world_model": preset.world_model}
-        templates = pretrained.random_params(preset, jax.random.PRNGKey(0))
+        templates = pretrained.param_templates(preset)  # shapes only: flax init op by op took minutes on the GPU
         for name in written:
             kind = nets[name]["net"]
             tmpl = getattr(templates, kind)

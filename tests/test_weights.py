@@ -56,3 +56,24 @@ def test_a_config_mismatch_names_the_file():
     tmpl = pretrained.random_params(get_preset("tiny"), jax.random.key(0), "random")
     with pytest.raises(ValueError, match="policy"):
         W.load_weights("policy", tmpl.policy, expected_config=get_preset("tiny").policy)
+
+
+@pytest.mark.parametrize("strategy", ["vanderer", "nomad", "rnd"])
+def test_param_templates_describe_random_params(strategy):
+    """Loading uses shape-only templates (no init compute): they must be random_params' tree."""
+    cfg = get_preset("tiny")
+    real = pretrained.random_params(cfg, jax.random.key(0), strategy)
+    tmpl = pretrained.param_templates(cfg, strategy)
+    assert jax.tree.structure(tmpl) == jax.tree.structure(real)
+    for t, r in zip(jax.tree.leaves(tmpl), jax.tree.leaves(real)):
+        assert isinstance(t, jax.ShapeDtypeStruct) and (t.shape, t.dtype) == (r.shape, r.dtype)
+
+
+def test_rnd_nets_of_loaded_params_are_the_fixed_random_ones():
+    """DP-RND's target and initial predictor are not loaded: they must equal random_params'."""
+    params, _, _ = pretrained.load_params(CPU, "rnd", town="town01")
+    ref = pretrained.random_params(CPU, jax.random.key(0), "rnd")
+    for a, b in zip(jax.tree.leaves((params.rnd_target, params.rnd_predictor_init)),
+                    jax.tree.leaves((ref.rnd_target, ref.rnd_predictor_init))):
+        assert not isinstance(a, jax.ShapeDtypeStruct)
+        assert (jax.numpy.asarray(a) == b).all()

@@ -8,6 +8,7 @@ target and initial predictor are random by design and drawn from a fixed key.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 
@@ -33,15 +34,15 @@ NEEDS = {
 }
 
 
-def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidanceParams:
-    """Randomly initialised nets of the preset's sizes (tests, benchmarks: NOT a trained agent).
+def _needs(strategy: str | None) -> tuple[str, ...]:
+    if strategy is None:
+        return ("policy", "world_model", "nomad", "rnd")
+    return NEEDS[strategy] + (("rnd",) if strategy == "rnd" else ())
 
-    With `strategy`, only the nets that strategy needs are built (the others are None).
-    """
+
+def _init_params(cfg: Preset, key, need: tuple[str, ...]) -> GuidanceParams:
     k = jax.random.split(key, 6)
     latent_shape = cfg.vae.latent_shape
-    need = NEEDS[strategy] + (("rnd",) if strategy == "rnd" else ()) if strategy else (
-        "policy", "world_model", "nomad", "rnd")
     target = predictor = None
     if "rnd" in need:
         target, predictor = rnd_net.init_rnd(k[4], latent_shape)
@@ -56,6 +57,22 @@ def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidancePara
     )
 
 
+def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidanceParams:
+    """Randomly initialised nets of the preset's sizes (tests, benchmarks: NOT a trained agent).
+
+    With `strategy`, only the nets that strategy needs are built (the others are None). Slow
+    (flax inits op by op: ~30 s for the cpu preset on a 2-core CPU; jitting it compiled for longer
+    still): to load weights, `param_templates` gives the structure without computing anything.
+    """
+    return _init_params(cfg, key, _needs(strategy))
+
+
+def param_templates(cfg: Preset, strategy: str | None = None) -> GuidanceParams:
+    """The nets' structure, shapes and dtypes (`jax.ShapeDtypeStruct` leaves), computing nothing:
+    all that loading weights into them needs (~1 s, against ~30 s for `random_params`)."""
+    return jax.eval_shape(functools.partial(_init_params, cfg, need=_needs(strategy)), jax.random.key(0))
+
+
 def load_params(cfg: Preset, strategy: str, town: str | None = None,
                 weights_dir: str | None = None) -> tuple[GuidanceParams, Preset, dict]:
     """Shipped (or `weights_dir`) weights for `strategy` in `town`.
@@ -65,7 +82,10 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
     """
     from vanderer_jax import weights as W
 
-    templates = random_params(cfg, jax.random.key(0), strategy)
+    templates = param_templates(cfg, strategy)
+    if strategy == "rnd":  # DP-RND's target and initial predictor are random by design: real values
+        target, predictor = rnd_net.init_rnd(jax.random.split(jax.random.key(0), 6)[4], cfg.vae.latent_shape)
+        templates = templates._replace(rnd_target=target, rnd_predictor_init=predictor)
     manifests = {}
 
     def get(name, template, expected, per_town):
