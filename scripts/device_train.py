@@ -468,8 +468,6 @@ def main_train(args) -> int:
 
 def unpack(src: str, dst: str, check: bool = True) -> list[str]:
     """Device outputs -> weights files (`<name>.msgpack` + `<name>.json`). Returns the names written."""
-    import jax
-
     from vanderer_jax.config import get_preset
     from vanderer_jax.train import checkpoint as ckpt
     from vanderer_jax.train import trainers as tr
