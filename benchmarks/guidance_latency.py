@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
 import socket
 import sys
@@ -40,6 +39,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from vanderer_jax import guidance, pretrained  # noqa: E402
+from vanderer_jax.atomic import atomic_write_json  # noqa: E402
 from vanderer_jax.config import cost_spec, get_preset, parse_cost_spec  # noqa: E402
 from vanderer_jax.machine import cpu_name, cpu_steal_s  # noqa: E402
 
@@ -355,6 +355,28 @@ def sweep_points(base, quick: bool):
     return pts
 
 
+def random_params_cached(cfg, strategy, path=None):
+    """`pretrained.random_params(cfg, key(0), strategy)`, kept in `path` between processes (the same
+    values: the file is only read into shape templates)."""
+    from vanderer_jax.train import checkpoint
+
+    if path and os.path.exists(path):
+        try:
+            tmpl = pretrained.param_templates(cfg, strategy)
+            nets, man = checkpoint.load_params(path, {k: v for k, v in tmpl._asdict().items() if v is not None})
+            if man.get("preset") == cfg.name and man.get("strategy") == strategy:
+                print(f"random nets from {path}")
+                return tmpl._replace(**nets)
+        except ValueError as e:  # another preset's or a broken file: make new ones
+            print(f"ignoring {path}: {e}")
+    params = pretrained.random_params(cfg, jax.random.key(0), strategy)
+    if path:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        checkpoint.save_params(path, {k: v for k, v in params._asdict().items() if v is not None},
+                               {"preset": cfg.name, "strategy": strategy})
+    return params
+
+
 def main(argv=None):
     steal0 = cpu_steal_s()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -386,6 +408,9 @@ def main(argv=None):
     ap.add_argument("--rank-town", default="town01")
     ap.add_argument("--rank-calls", type=int, default=41, help="length of the drive of --compare-dtype")
     ap.add_argument("--rank-every", type=int, default=5, help="compare the rankings every this many calls")
+    ap.add_argument("--params-cache", default=None,
+                    help="msgpack file of the random nets: loaded when it exists, else written; "
+                         "saves the op-by-op flax init (~40-50 s for the paper preset) in later processes")
     ap.add_argument("--tag", default="", help="suffix of the JSON file name")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -398,7 +423,7 @@ def main(argv=None):
     sweep_batch = [int(x) for x in (args.sweep_batch or ("1,16" if args.full else "1")).split(",")]
 
     base = get_preset(args.preset).replace(guidance={"strategy": args.strategy, "variance_threshold": 0.0})
-    params = pretrained.random_params(base, jax.random.key(0), args.strategy)
+    params = random_params_cached(base, args.strategy, args.params_cache)
     dev = device_name()
     peak, peak_note = peak_for(dev, args.peak_flops)
     print(f"device: {dev}   jax {jax.__version__}   preset {args.preset}   strategy {args.strategy}   "
@@ -406,6 +431,21 @@ def main(argv=None):
     print(f"peak: {peak / 1e12:.3f} TFLOP/s ({peak_note})" if peak else f"peak: n/a ({peak_note})")
     print("FLOPs: XLA cost analysis of the compiled step (scan/while bodies counted once)")
     rows = []
+    tag = f"_{args.tag}" if args.tag else ""
+    out = args.out or os.path.join(os.path.dirname(__file__), "results",
+                                   f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
+    if os.path.isdir(out):  # --out may name a folder (e.g. the device's $OUT)
+        out = os.path.join(out, f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
+    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
+    env_flags = os.environ.get("XLA_FLAGS", "")
+
+    def write(cache=None, parts=None, ranking=None, steal=None, complete=False):
+        # after every row too: a run cut short by a device call's time limit keeps its rows
+        atomic_write_json(out, {
+            "device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
+            "peak_flops": peak, "peak_note": peak_note, "frames": args.frames, "xla_flags": env_flags,
+            "load_avg": os.getloadavg(), "cpu_steal_s": steal, "complete": complete, "rows": rows,
+            "latent_cache": cache, "breakdown": parts, "dtype_ranking": ranking}, indent=2, sort_keys=False)
 
     def run_row(label, cfg, batch):
         r = bench_one(params, cfg, batch, args.repeats, args.frames)
@@ -416,6 +456,7 @@ def main(argv=None):
               f"  p90 {r['p90_s'] * 1e3:9.2f} ms  {r['flops'] / 1e9:9.3f} GFLOP  "
               f"{r['flops_per_s'] / 1e12:7.4f} TFLOP/s  peak {util}", flush=True)
         rows.append(r)
+        write()
 
     g = base.guidance
     if args.wm_variants:
@@ -426,7 +467,6 @@ def main(argv=None):
         variants = [wm_variant_name(base.world_model)]
     for v in variants:
         parse_wm_variant(v)  # bad tokens fail before any compile
-    env_flags = os.environ.get("XLA_FLAGS", "")
     if env_flags:
         print(f"XLA_FLAGS: {env_flags}")
     for spec in (args.costs.split(",") if args.costs else [None]):
@@ -468,18 +508,7 @@ def main(argv=None):
     if steal is not None:
         print(f"CPU time stolen by the VM's host during this run: {steal:.1f} s"
               + ("  (timings are unreliable)" if steal > 2 else ""))
-    tag = f"_{args.tag}" if args.tag else ""
-    out = args.out or os.path.join(os.path.dirname(__file__), "results",
-                                   f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
-    if os.path.isdir(out):  # --out may name a folder (e.g. the device's $OUT)
-        out = os.path.join(out, f"guidance_latency_{socket.gethostname()}_{args.preset}{tag}.json")
-    os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"device": dev, "jax": jax.__version__, "preset": args.preset, "strategy": args.strategy,
-                   "peak_flops": peak, "peak_note": peak_note, "frames": args.frames,
-                   "xla_flags": env_flags, "load_avg": os.getloadavg(), "cpu_steal_s": steal, "rows": rows, "latent_cache": cache, "breakdown": parts,
-                   "dtype_ranking": ranking},
-                  f, indent=2)
+    write(cache, parts, ranking, steal, complete=True)
     print(f"wrote {out}")
 
 
