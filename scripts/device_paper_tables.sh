@@ -17,6 +17,12 @@
 # train: expert data in all towns (GPU collection), then the paper-size policy, NoMaD and world
 #        model, encoding with the shipped VAE, into build/paper_weights. $OUT: paper_train.tgz
 #        (manifests, training log, loss curves; no weights).
+# Session 9 (the first run on a GPU, H100): the machine's start took ~350 s of device time before
+# call 1 began; collect 50 s, policy 217 s (20 epochs), world model 107 s (11 epochs); NoMaD got
+# 25 steps from its 0.08 share (its compile alone took 65 s), so it is no longer trained here by
+# default (STAGES=collect,policy,nomad,world_model puts it back; then add the nomad row to ROWS).
+# Call 2 lost its VANDERER row to the sweep's setup, which then took 4.5 min on the GPU (flax's
+# op-by-op init of the weight templates, fixed since: shape-only templates).
 # sweep: Table I rows (ROWS, in this priority order) x 5 towns x 3 start poses, CALLS policy calls
 #        per town, each row one batched program, into build/runs_paper. Resumable: a rerun on the
 #        same machine skips finished runs. $OUT: runs_paper.tgz and the table.
@@ -39,7 +45,7 @@ unpack() {  # the trainer's outputs -> a weights folder, with the shipped VAE th
 train() {  # train SECONDS
   # the trainer stops itself at --budget-s; `timeout` is the last resort
   timeout $(( $1 + 20 )) python3 scripts/device_train.py --preset paper --out build/paper_train \
-    --work build/paper_work --stages "${STAGES:-collect,policy,nomad,world_model}" \
+    --work build/paper_work --stages "${STAGES:-collect,policy,world_model}" \
     --vae-from vanderer_jax/weights --no-finetune --outputs-stay --share nomad=0.08 --budget-s "$1" ${TRAIN_ARGS:-}
   rc=$?
   unpack || rc=1
@@ -54,7 +60,7 @@ sweep() {
     unpack  # a train call whose unpack failed: its raw outputs are still here
   fi
   [ -f build/paper_weights/policy.msgpack ] || { echo "no build/paper_weights: run 'train' on this machine first"; exit 2; }
-  for row in ${ROWS:-vanderer random rnd nomad vanderer:paper}; do
+  for row in ${ROWS:-vanderer random rnd vanderer:paper}; do
     l=$(left)
     if [ "$l" -lt 100 ]; then echo "== $row: skipped ($l s left)"; continue; fi
     echo "== $row ($l s left)"
@@ -69,7 +75,9 @@ sweep() {
   ls -la "$OUT_DIR"
 }
 case "${1:-}" in
-  train) train $(( $(left) - 35 )) ;;
+  # the margin: a stage can overrun its share by its compile (session 9: NoMaD's 60 s took 135 s),
+  # then unpack and tar
+  train) train $(( $(left) - 60 )) ;;
   sweep) sweep ;;
   # one call: train for TRAIN_S seconds (default 270), sweep with the rest (defaults to the two
   # rows that matter most: VANDERER and the policy alone)
