@@ -107,8 +107,12 @@ def main(argv=None):
               f"max |difference| of the novelty {diff[n]:.2e}")
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump({"machine": machine_name(), "args": vars(a), "summary": summary, "paired_ratio": paired,
-                       "max_abs_diff": diff, "cpu_steal_s": steal, "wall_ms": wall, "cpu_ms": cpu}, fh)
+            # --old: one ratio and one difference (new against old); --pair-batches: one per variant
+            one = a.old is not None
+            json.dump({"machine": machine_name(), "args": vars(a), "summary": summary,
+                       "paired_ratio": paired["new"] if one else paired,
+                       "max_abs_diff": diff["new"] if one else diff, "reference": ref,
+                       "cpu_steal_s": steal, "wall_ms": wall, "cpu_ms": cpu}, fh)
         print(f"wrote {a.out}")
 
 

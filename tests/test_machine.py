@@ -42,3 +42,20 @@ def test_matching_ab_runs_and_agrees_with_itself(tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--old",
                         str(tmp_path / "nope.py")], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "no such file" in r.stderr
+
+
+def test_matching_ab_pair_batches_agree(tmp_path):
+    """--pair-batches: this checkout's novelty at several tile sizes gives the same values."""
+    import json
+
+    out = tmp_path / "pb.json"
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--pair-batches",
+                        "4,1", "--rounds", "2", "--n", "2", "--m", "4", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.load(open(out))
+    assert set(d["summary"]) == {"pair_batch=4", "pair_batch=1"} and d["reference"] == "pair_batch=4"
+    assert d["max_abs_diff"]["pair_batch=1"] <= 1e-5
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--pair-batches",
+                        "0"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "positive" in r.stderr
