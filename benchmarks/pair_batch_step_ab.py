@@ -1,0 +1,88 @@
+"""A/B of the matching's tile size (pair_batch) inside the whole guided step, cpu preset, one
+process, calls interleaved (order flipped every round) so load drift hits every variant alike.
+
+    python benchmarks/pair_batch_step_ab.py --pair-batches 4,16 --rounds 10
+
+`novelty`'s default tile is `matching.default_pair_batch`, from `matching.CPU_PAIR_BATCH_BYTES`
+(1 MiB = 4 pairs of 16x16 patches); each variant is compiled with that budget set to its size.
+Random nets of the preset's sizes, full database (as `guidance_latency.py`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import jax  # noqa: E402
+
+import guidance_latency as gl  # noqa: E402
+from vanderer_jax import matching  # noqa: E402
+from vanderer_jax.config import get_preset  # noqa: E402
+from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pair-batches", default="4,16")
+    p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    pbs = [int(x) for x in a.pair_batches.split(",") if x]
+    cfg = get_preset(a.preset).replace(guidance={"strategy": "vanderer", "variance_threshold": 0.0})
+    params = gl.random_params_cached(cfg, "vanderer", None)
+    lat = cfg.vae.latent_shape
+    per_pair = 4 * (lat[0] * lat[1]) ** 2
+    saved = matching.CPU_PAIR_BATCH_BYTES
+    variants = {}
+    try:
+        for b in pbs:
+            matching.CPU_PAIR_BATCH_BYTES = b * per_pair  # read when the step is traced
+            c, args, comp, _ = gl.compile_step(params, cfg, 1)
+            args = list(args)
+            out = c(*args)
+            jax.block_until_ready(out)
+            args[2] = out[1]
+            variants[b] = (c, args)
+            print(f"pair_batch={b}: compiled in {comp:.1f} s", flush=True)
+    finally:
+        matching.CPU_PAIR_BATCH_BYTES = saved
+    times = {b: [] for b in variants}
+    steal0 = cpu_steal_s()
+    for r in range(a.rounds):
+        for b in (pbs if r % 2 == 0 else pbs[::-1]):
+            c, args = variants[b]
+            t0 = time.perf_counter()
+            out = c(*args)
+            jax.block_until_ready(out)
+            times[b].append(1e3 * (time.perf_counter() - t0))
+            args[2] = out[1]  # the memory carries on, as in a drive
+    steal = None if steal0 is None else cpu_steal_s() - steal0
+    ref = pbs[0]
+    print(f"device {machine_name()}, preset {a.preset}, guided step, {a.rounds} rounds")
+    res = {}
+    for b in pbs:
+        ratio = float(np.median(np.asarray(times[b]) / np.asarray(times[ref])))
+        res[b] = {"median_ms": float(np.median(times[b])), "p90_ms": float(np.percentile(times[b], 90)),
+                  "paired_ratio": ratio}
+        print(f"  pair_batch={b}: median {res[b]['median_ms']:7.1f} ms  p90 {res[b]['p90_ms']:7.1f}  "
+              f"paired ratio vs {ref}: {ratio:.3f}")
+    if steal is not None:
+        print(f"  CPU time stolen by the VM's host: {steal:.1f} s")
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump({"machine": machine_name(), "args": vars(a), "results": res, "times_ms": times,
+                       "cpu_steal_s": steal}, f)
+        print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()
