@@ -360,20 +360,22 @@ def random_params_cached(cfg, strategy, path=None):
     values: the file is only read into shape templates)."""
     from vanderer_jax.train import checkpoint
 
+    def nets(gp):  # the file holds the nets this strategy has (GuidanceParams' None fields left out)
+        return {k: v for k, v in gp._asdict().items() if v is not None}
+
     if path and os.path.exists(path):
         try:
             tmpl = pretrained.param_templates(cfg, strategy)
-            nets, man = checkpoint.load_params(path, {k: v for k, v in tmpl._asdict().items() if v is not None})
+            loaded, man = checkpoint.load_params(path, nets(tmpl))
             if man.get("preset") == cfg.name and man.get("strategy") == strategy:
                 print(f"random nets from {path}")
-                return tmpl._replace(**nets)
+                return tmpl._replace(**loaded)
         except ValueError as e:  # another preset's or a broken file: make new ones
             print(f"ignoring {path}: {e}")
     params = pretrained.random_params(cfg, jax.random.key(0), strategy)
     if path:
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        checkpoint.save_params(path, {k: v for k, v in params._asdict().items() if v is not None},
-                               {"preset": cfg.name, "strategy": strategy})
+        checkpoint.save_params(path, nets(params), {"preset": cfg.name, "strategy": strategy})
     return params
 
 

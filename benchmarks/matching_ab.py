@@ -26,11 +26,13 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from _ab import paired_summary  # noqa: E402
 from vanderer_jax import matching as new  # noqa: E402
 from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
 
@@ -93,7 +95,7 @@ def main(argv=None):
                    "min_ms": float(np.min(wall[n])), "cpu_median_ms": float(np.median(cpu[n]))} for n in fns}
     names = list(fns)
     ref, others = (("old", ["new"]) if a.old is not None else (names[0], names[1:]))
-    paired = {n: float(np.median(np.asarray(wall[n]) / np.asarray(wall[ref]))) for n in others}
+    paired = {n: paired_summary(wall, ref)[n]["paired_ratio"] for n in others}
     diff = {n: float(np.max(np.abs(vals[n] - vals[ref]))) for n in others}
     print(f"device {machine_name()}, N={a.n} M={a.m} {a.cost}+{a.descriptor}, {a.rounds} rounds")
     for n, s in summary.items():

@@ -14,9 +14,6 @@ import argparse
 import json
 import os
 import sys
-import time
-
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -24,6 +21,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jax  # noqa: E402
 
 import guidance_latency as gl  # noqa: E402
+from _ab import interleaved_ms, paired_summary  # noqa: E402
 from vanderer_jax import matching  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
 from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
@@ -55,26 +53,25 @@ def main(argv=None):
             print(f"pair_batch={b}: compiled in {comp:.1f} s", flush=True)
     finally:
         matching.CPU_PAIR_BATCH_BYTES = saved
-    times = {b: [] for b in variants}
-    steal0 = cpu_steal_s()
-    for r in range(a.rounds):
-        for b in (pbs if r % 2 == 0 else pbs[::-1]):
-            c, args = variants[b]
-            t0 = time.perf_counter()
+
+    def call(b):
+        c, args = variants[b]
+
+        def run():
             out = c(*args)
             jax.block_until_ready(out)
-            times[b].append(1e3 * (time.perf_counter() - t0))
             args[2] = out[1]  # the memory carries on, as in a drive
+        return run
+
+    steal0 = cpu_steal_s()
+    times = interleaved_ms({b: call(b) for b in pbs}, a.rounds)
     steal = None if steal0 is None else cpu_steal_s() - steal0
     ref = pbs[0]
     print(f"device {machine_name()}, preset {a.preset}, guided step, {a.rounds} rounds")
-    res = {}
+    res = paired_summary(times, ref)
     for b in pbs:
-        ratio = float(np.median(np.asarray(times[b]) / np.asarray(times[ref])))
-        res[b] = {"median_ms": float(np.median(times[b])), "p90_ms": float(np.percentile(times[b], 90)),
-                  "paired_ratio": ratio}
         print(f"  pair_batch={b}: median {res[b]['median_ms']:7.1f} ms  p90 {res[b]['p90_ms']:7.1f}  "
-              f"paired ratio vs {ref}: {ratio:.3f}")
+              f"paired ratio vs {ref}: {res[b]['paired_ratio']:.3f}")
     if steal is not None:
         print(f"  CPU time stolen by the VM's host: {steal:.1f} s")
     if a.out:
