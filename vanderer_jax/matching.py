@@ -37,7 +37,10 @@ POSITION_WEIGHT = 2.0  # "position" descriptor: (row, col) / (h, w) * this, besi
 # entries of 784 patches (the paper's sizes: 20 GB of distances) fit on a GPU, and on CPU the
 # chunk stays in cache.
 PAIR_BATCH_BYTES = 1 << 30
-CPU_PAIR_BATCH_BYTES = 1 << 20
+# 2 MiB = 8 pairs at the cpu preset: in the whole guided step on a 2-core EPYC (Zen 3), 8 pairs
+# were 6.9 % faster than 1 MiB's 4 and 16 no better (benchmarks/NOTES.md, session 9); the novelty
+# is bit-identical at every tile size
+CPU_PAIR_BATCH_BYTES = 2 << 20
 
 
 # ---------------------------------------------------------------- boundary checks (outside jit)
@@ -394,8 +397,8 @@ def pair_cost_fn(cost: str) -> Callable[..., jax.Array]:
 # ---------------------------------------------------------------- novelty against a database
 def default_pair_batch(cost: str, h: int, w: int, c: int, backend: str | None = None) -> int:
     """How many (query, entry) pairs `novelty` processes at once by default: on CPU, as many
-    distance matrices as fit in ~1 MiB (they stay in cache: measured 2-3x faster per pair than
-    one big batch); on accelerators, as many as fit in PAIR_BATCH_BYTES."""
+    distance matrices as fit in CPU_PAIR_BATCH_BYTES (2 MiB: they stay in cache; measured 2-3x
+    faster per pair than one big batch); on accelerators, as many as fit in PAIR_BATCH_BYTES."""
     backend = backend or jax.default_backend()
     per_pair = 4 * (h * w * c if cost == "aligned_l2" else (h * w) ** 2)
     budget = CPU_PAIR_BATCH_BYTES if backend == "cpu" else PAIR_BATCH_BYTES
