@@ -40,7 +40,15 @@ def parser(desc: str) -> argparse.ArgumentParser:
                    help="run nothing: build the tables from the finished runs in the runs folder")
     p.add_argument("--group-towns", action="store_true",
                    help="with --calls: run each method's towns as ONE batched program (one compile per method)")
+    p.add_argument("--tag", default="",
+                   help="suffix of the output files' names, e.g. _300: results/<name>_<preset><tag>.md")
     return p
+
+
+def result_file(args, name: str, ext: str) -> str:
+    """experiments/results/<name>_<preset><tag>.<ext>: the tag keeps, e.g., a 300-call figure
+    beside the 100-call one."""
+    return os.path.join(HERE, "results", f"{name}_{args.preset}{args.tag}.{ext}")
 
 
 def runs_dir(args) -> str:

@@ -9,9 +9,7 @@ one process (comparable across rows), and the sweep's wall time per environment-
 group the runs ran in (groups differ in size, machine load and session, so only a rough check).
 """
 
-import os
-
-from _common import HERE, TOWNS, fmt, group, label, mean_std, parser, step_latency, sweep, write_text
+from _common import TOWNS, fmt, group, label, mean_std, parser, result_file, step_latency, sweep, write_text
 
 METHODS = [("no_dp", None), ("no_frm", None), ("vanderer", None)]
 
@@ -60,4 +58,4 @@ if __name__ == "__main__":
     note = (f"\n{args.preset} preset, {args.calls or 'default'} policy calls, seeds {args.seeds}; latency "
             f"median of {args.latency_repeats} calls after a warm-up, random nets of the preset's sizes, "
             "full database.\n")
-    write_text(os.path.join(HERE, "results", f"ablations_{args.preset}.md"), "\n".join(lines) + "\n" + note)
+    write_text(result_file(args, "ablations", "md"), "\n".join(lines) + "\n" + note)

@@ -1,15 +1,13 @@
 """Fig. 6: APL against simulation steps for random (NoMaD*), greedy and VANDERER, per town,
 with bands of ± one std over seeds."""
 
-import os
-
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from _common import HERE, group, label, parser, sweep
+from _common import group, label, parser, result_file, sweep
 
 METHODS = [("random", None), ("greedy", None), ("vanderer", None)]
 
@@ -52,6 +50,6 @@ if __name__ == "__main__":
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"APL and area vs simulation steps ({args.preset} preset, mean ± std over seeds)")
     fig.tight_layout()
-    out = os.path.join(HERE, "results", f"apl_vs_steps_{args.preset}.png")
+    out = result_file(args, "apl_vs_steps", "png")
     fig.savefig(out, dpi=110)
     print(f"wrote {out}")

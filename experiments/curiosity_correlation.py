@@ -20,7 +20,7 @@ import os
 import jax
 import numpy as np
 
-from _common import CALLS, HERE, parser, write_text
+from _common import CALLS, HERE, parser, result_file, write_text
 
 
 def spearman(a, b):
@@ -57,7 +57,7 @@ if __name__ == "__main__":
 
     from vanderer_jax.sweep import seed_keys
 
-    raw_dir = os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}")
+    raw_dir = os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}{args.tag}")
     lines = ["Spearman rho of VCM novelty vs geometric novelty (pairs in brackets)", "",
              "| town | executed candidate | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):
@@ -96,4 +96,4 @@ if __name__ == "__main__":
             cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
         cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
         lines.append(f"| {town} | " + " | ".join(cells) + " |")
-    write_text(os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}.md"), "\n".join(lines) + "\n")
+    write_text(result_file(args, "curiosity_correlation", "md"), "\n".join(lines) + "\n")

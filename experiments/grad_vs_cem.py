@@ -5,9 +5,7 @@ novelty (`grad`); picks the number of gradient steps whose latency matches CEM's
 on the same towns and seeds and reports Area / APL and s per call.
 """
 
-import os
-
-from _common import HERE, fmt, group, label, mean_std, parser, step_latency, sweep, write_text
+from _common import fmt, group, label, mean_std, parser, result_file, step_latency, sweep, write_text
 
 
 if __name__ == "__main__":
@@ -50,4 +48,4 @@ if __name__ == "__main__":
             cells += [fmt(mean_std([r["metrics"]["area_m2"] for r in rs])),
                       fmt(mean_std([r["metrics"]["apl_m"] for r in rs]), 2)]
         lines.append(f"| {label(m, None)} | " + " | ".join(cells) + " |")
-    write_text(os.path.join(HERE, "results", f"grad_vs_cem_{args.preset}.md"), "\n".join(lines) + "\n")
+    write_text(result_file(args, "grad_vs_cem", "md"), "\n".join(lines) + "\n")

@@ -1,14 +1,12 @@
 """Fig. 5: VANDERER (CEM guidance) vs greedy selection of the most novel candidate, all towns."""
 
-import os
-
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from _common import HERE, group, label, mean_std, parser, sweep, write_text
+from _common import group, label, mean_std, parser, result_file, sweep, write_text
 
 METHODS = [("greedy", None), ("vanderer", None)]
 
@@ -31,7 +29,7 @@ if __name__ == "__main__":
         ax.legend()
     fig.suptitle(f"Guidance ablation ({args.preset} preset, mean ± std over seeds)")
     fig.tight_layout()
-    out = os.path.join(HERE, "results", f"guidance_ablation_{args.preset}.png")
+    out = result_file(args, "guidance_ablation", "png")
     fig.savefig(out, dpi=110)
-    write_text(os.path.join(HERE, "results", f"guidance_ablation_{args.preset}.md"), "\n".join(lines) + "\n")
+    write_text(result_file(args, "guidance_ablation", "md"), "\n".join(lines) + "\n")
     print(f"wrote {out}")

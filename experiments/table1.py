@@ -7,8 +7,7 @@ Area (m^2) and APL (m) per town, mean ± std over seeds; PF averaged over towns.
 run is its own JSON in the runs folder; a rerun skips finished runs (`--force` redoes them).
 """
 
-from _common import HERE, fmt, group, label, mean_std, parser, sweep, write_text
-import os
+from _common import fmt, group, label, mean_std, parser, result_file, sweep, write_text
 
 import numpy as np
 
@@ -78,6 +77,6 @@ if __name__ == "__main__":
         args.report_only = True
     res = sweep(args, methods)
     towns = args.towns.split(",")
-    write_text(args.out or os.path.join(HERE, "results", f"table1_{args.preset}.md"),
+    write_text(args.out or result_file(args, "table1", "md"),
                table(res, methods, towns) + "\n" + paired_table(res, methods, towns)
                + ("\n" + paired_table(res, EXTRAS, towns, ref=("nomad", None)) if args.extras else ""))

@@ -1,11 +1,9 @@
 """Fig. 4: top-down maps of each method's path (red), start (green star), end (blue star), in
 towns 1, 3 and 5 (seed 0)."""
 
-import os
-
 import numpy as np
 
-from _common import HERE, group, label, parser, sweep
+from _common import group, label, parser, result_file, sweep
 
 METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None)]
 
@@ -31,6 +29,6 @@ if __name__ == "__main__":
             cv2.putText(img, f"{label(m, c)} {t}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
             tiles.append(img)
         rows.append(np.concatenate(tiles, axis=1))
-    out = os.path.join(HERE, "results", f"trajectories_{args.preset}.png")
+    out = result_file(args, "trajectories", "png")
     maps.save_png(np.concatenate(rows, axis=0), out)
     print(f"wrote {out}")
