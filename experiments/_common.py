@@ -45,6 +45,15 @@ def parser(desc: str) -> argparse.ArgumentParser:
     return p
 
 
+def shrink_png(path: str, colors: int = 128) -> None:
+    """Rewrite a figure as a palette PNG (3-4x smaller; plots and maps have few colours): a device
+    call carries the whole tracked tree, 64 MiB at most, and the weights take most of it."""
+    from PIL import Image  # matplotlib's own dependency
+
+    img = Image.open(path).convert("RGB")
+    img.quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+
+
 def result_file(args, name: str, ext: str) -> str:
     """experiments/results/<name>_<preset><tag>.<ext>: the tag keeps, e.g., a 300-call figure
     beside the 100-call one."""

@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from _common import group, label, parser, result_file, sweep
+from _common import group, label, parser, result_file, shrink_png, sweep
 
 METHODS = [("random", None), ("greedy", None), ("vanderer", None)]
 
@@ -52,4 +52,5 @@ if __name__ == "__main__":
     fig.tight_layout()
     out = result_file(args, "apl_vs_steps", "png")
     fig.savefig(out, dpi=110)
+    shrink_png(out)
     print(f"wrote {out}")

@@ -6,7 +6,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from _common import group, label, mean_std, parser, result_file, sweep, write_text
+from _common import group, label, mean_std, parser, result_file, shrink_png, sweep, write_text
 
 METHODS = [("greedy", None), ("vanderer", None)]
 
@@ -31,5 +31,6 @@ if __name__ == "__main__":
     fig.tight_layout()
     out = result_file(args, "guidance_ablation", "png")
     fig.savefig(out, dpi=110)
+    shrink_png(out)
     write_text(result_file(args, "guidance_ablation", "md"), "\n".join(lines) + "\n")
     print(f"wrote {out}")

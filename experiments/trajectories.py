@@ -3,7 +3,7 @@ towns 1, 3 and 5 (seed 0)."""
 
 import numpy as np
 
-from _common import group, label, parser, result_file, sweep
+from _common import group, label, parser, result_file, shrink_png, sweep
 
 METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None)]
 
@@ -31,4 +31,5 @@ if __name__ == "__main__":
         rows.append(np.concatenate(tiles, axis=1))
     out = result_file(args, "trajectories", "png")
     maps.save_png(np.concatenate(rows, axis=0), out)
+    shrink_png(out)
     print(f"wrote {out}")
