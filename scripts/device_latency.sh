@@ -7,6 +7,7 @@
 # made once (flax's op-by-op init, ~1 min on the GPU) and read from build/ by later processes.
 #
 #   device run:  command: bash scripts/device_latency.sh     (no wheels needed: random nets, no env)
+#   env: BUDGET_S (default 560), PRESET (paper), ONLY (a subset of the tags below, e.g. "batch16")
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
@@ -17,6 +18,8 @@ python3 -c "import jax, jaxlib; print('jax', jax.__version__, 'jaxlib', jaxlib._
 CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 run() {  # run TAG MIN_SECONDS_LEFT XLA_FLAGS ARGS...
   local tag=$1 need=$2 flags=$3; shift 3
+  # ONLY="batch16 cmdbuf": just these processes (in this script's order), e.g. with little budget
+  if [ -n "${ONLY:-}" ] && [[ " $ONLY " != *" $tag "* ]]; then return; fi
   local left=$(( BUDGET - ($(date +%s) - T0) ))
   if [ "$left" -lt "$need" ]; then echo "== $tag: skipped ($left s left < $need s)"; return; fi
   echo "== $tag (XLA_FLAGS='$flags', $left s left)"
