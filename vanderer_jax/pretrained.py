@@ -63,8 +63,13 @@ def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidancePara
     With `strategy`, only the nets that strategy needs are built (the others are None). Slow
     (flax inits op by op: ~30 s for the cpu preset on a 2-core CPU; jitting it compiled for longer
     still): to load weights, `param_templates` gives the structure without computing anything.
+    The init runs on the host CPU and the nets are then put on the default device: on a GPU each
+    of flax's small init ops is its own kernel (the paper preset's init took ~1 min on an H100).
     """
-    return _init_params(cfg, key, _needs(strategy))
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        params = _init_params(cfg, jax.device_put(key, cpu), _needs(strategy))
+    return jax.device_put(params, jax.devices()[0])
 
 
 def param_templates(cfg: Preset, strategy: str | None = None) -> GuidanceParams:
