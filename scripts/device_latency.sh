@@ -4,7 +4,8 @@
 # Every process writes its JSON to $OUT (tagged); a process that would outrun the call's budget
 # is skipped, and one that crashes (an XLA flag this jaxlib lacks) does not stop the rest. Each
 # JSON is rewritten after every row (a process cut short keeps its rows), and the random nets are
-# made once (flax's op-by-op init, ~1 min on the GPU) and read from build/ by later processes.
+# made once (flax's op-by-op init, on the host CPU since session 10: it took ~1 min on the GPU)
+# and read from build/ by later processes.
 #
 #   device run:  command: bash scripts/device_latency.sh     (no wheels needed: random nets, no env)
 #   env: BUDGET_S (default 560), PRESET (paper), ONLY (a subset of the tags below, e.g. "batch16")

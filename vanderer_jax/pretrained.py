@@ -66,7 +66,10 @@ def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidancePara
     The init runs on the host CPU and the nets are then put on the default device: on a GPU each
     of flax's small init ops is its own kernel (the paper preset's init took ~1 min on an H100).
     """
-    cpu = jax.devices("cpu")[0]
+    try:
+        cpu = jax.devices("cpu")[0]
+    except RuntimeError:  # JAX_PLATFORMS without cpu: init where we are
+        return _init_params(cfg, key, _needs(strategy))
     with jax.default_device(cpu):
         params = _init_params(cfg, jax.device_put(key, cpu), _needs(strategy))
     return jax.device_put(params, jax.devices()[0])
