@@ -131,3 +131,27 @@ def test_table1_paired_table_against_numpy():
     assert cells[5] == f"{int((d > 0).sum())}/6"
     assert "| DP-RND | 0 | not run |" in out
     assert "| NoMaD* |" not in out  # the reference row itself is not listed
+
+
+def test_result_file_tag_and_shrink_png(tmp_path):
+    """--tag suffixes the output name; shrink_png keeps the figure's size and, for a plot's few
+    colours, its pixels, while making the file smaller."""
+    import _common
+    import cv2
+
+    args = _common.parser("t").parse_args(["--preset", "tiny", "--tag", "_300"])
+    assert _common.result_file(args, "table1", "md").endswith(os.path.join("results", "table1_tiny_300.md"))
+    assert _common.result_file(_common.parser("t").parse_args([]), "fig", "png").endswith("fig_cpu.png")
+
+    img = np.full((120, 200, 3), 255, np.uint8)  # white, with three coloured bars and noise-free text
+    for i, c in enumerate(((31, 119, 180), (255, 127, 14), (44, 160, 44))):
+        img[20:100, 20 + 60 * i:60 + 60 * i] = c
+    cv2.putText(img, "area", (5, 115), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    path = str(tmp_path / "fig.png")
+    cv2.imwrite(path, img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 0])
+    before = os.path.getsize(path)
+    _common.shrink_png(path)
+    out = cv2.imread(path)[..., ::-1]
+    assert out.shape == img.shape and os.path.getsize(path) < before
+    assert np.abs(out.astype(int) - img.astype(int)).max() <= 8  # palette error on antialiased text only
+    assert (out[20:100, 20:60] == (31, 119, 180)).all()
