@@ -4,6 +4,8 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from vanderer_jax import pretrained
@@ -77,3 +79,25 @@ def test_rnd_nets_of_loaded_params_are_the_fixed_random_ones():
                     jax.tree.leaves((ref.rnd_target, ref.rnd_predictor_init))):
         assert not isinstance(a, jax.ShapeDtypeStruct)
         assert (jax.numpy.asarray(a) == b).all()
+
+
+def test_random_params_host_init_path_is_the_same_and_uncommitted(monkeypatch):
+    """Off the CPU, random_params inits on the host CPU and moves the nets to the default device.
+    Same values, and arrays that jit treats like fresh ones: committed arrays (what
+    jax.device_put(x, device) makes) compile a second time once a step's output is fed back."""
+    cfg = get_preset("tiny")
+    ref = pretrained.random_params(cfg, jax.random.key(0), "vanderer")
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")  # take the accelerator path, on CPU
+    moved = pretrained.random_params(cfg, jax.random.key(0), "vanderer")
+    assert jax.tree.structure(moved) == jax.tree.structure(ref)
+    for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    def compiles(w):
+        f = jax.jit(lambda w, m: m + w.sum())
+        f(w, f(w, jnp.zeros(())))
+        return f._cache_size()
+
+    w = jax.tree.leaves(moved)[0]
+    assert compiles(w) == 1
+    assert compiles(jax.device_put(w, jax.devices()[0])) == 2  # what the check above guards against

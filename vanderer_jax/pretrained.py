@@ -11,6 +11,8 @@ import dataclasses
 import functools
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from vanderer_jax import policy, world_model
 from vanderer_jax.config import Preset
@@ -66,13 +68,22 @@ def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidancePara
     The init runs on the host CPU and the nets are then put on the default device: on a GPU each
     of flax's small init ops is its own kernel (the paper preset's init took ~1 min on an H100).
     """
+    if jax.default_backend() == "cpu":
+        return _init_params(cfg, key, _needs(strategy))
     try:
         cpu = jax.devices("cpu")[0]
     except RuntimeError:  # JAX_PLATFORMS without cpu: init where we are
         return _init_params(cfg, key, _needs(strategy))
     with jax.default_device(cpu):
         params = _init_params(cfg, jax.device_put(key, cpu), _needs(strategy))
-    return jax.device_put(params, jax.devices()[0])
+    return _to_default_device(params)
+
+
+def _to_default_device(tree):
+    """Arrays -> uncommitted arrays on the default device, as jnp.asarray makes them. A committed
+    `jax.device_put(x, device)` would not do: jit specialises on committedness, so a guided step
+    fed committed nets and uncommitted memory compiles again on its second call."""
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), tree)
 
 
 def param_templates(cfg: Preset, strategy: str | None = None) -> GuidanceParams:
