@@ -54,10 +54,10 @@ def shrink_png(path: str, colors: int = 128) -> None:
     img.quantize(colors=colors, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
 
 
-def result_file(args, name: str, ext: str) -> str:
-    """experiments/results/<name>_<preset><tag>.<ext>: the tag keeps, e.g., a 300-call figure
-    beside the 100-call one."""
-    return os.path.join(HERE, "results", f"{name}_{args.preset}{args.tag}.{ext}")
+def result_file(args, name: str, ext: str | None = None) -> str:
+    """experiments/results/<name>_<preset><tag>[.<ext>] (no ext: a folder): the tag keeps, e.g.,
+    a 300-call figure beside the 100-call one."""
+    return os.path.join(HERE, "results", f"{name}_{args.preset}{args.tag}" + (f".{ext}" if ext else ""))
 
 
 def runs_dir(args) -> str:

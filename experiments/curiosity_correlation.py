@@ -20,7 +20,7 @@ import os
 import jax
 import numpy as np
 
-from _common import CALLS, HERE, parser, result_file, write_text
+from _common import CALLS, parser, result_file, write_text
 
 
 def spearman(a, b):
@@ -57,7 +57,7 @@ if __name__ == "__main__":
 
     from vanderer_jax.sweep import seed_keys
 
-    raw_dir = os.path.join(HERE, "results", f"curiosity_correlation_{args.preset}{args.tag}")
+    raw_dir = result_file(args, "curiosity_correlation")
     lines = ["Spearman rho of VCM novelty vs geometric novelty (pairs in brackets)", "",
              "| town | executed candidate | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):

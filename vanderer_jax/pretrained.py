@@ -68,15 +68,23 @@ def random_params(cfg: Preset, key, strategy: str | None = None) -> GuidancePara
     The init runs on the host CPU and the nets are then put on the default device: on a GPU each
     of flax's small init ops is its own kernel (the paper preset's init took ~1 min on an H100).
     """
-    if jax.default_backend() == "cpu":
-        return _init_params(cfg, key, _needs(strategy))
-    try:
-        cpu = jax.devices("cpu")[0]
-    except RuntimeError:  # JAX_PLATFORMS without cpu: init where we are
+    cpu = _host_cpu()
+    if cpu is None:
         return _init_params(cfg, key, _needs(strategy))
     with jax.default_device(cpu):
         params = _init_params(cfg, jax.device_put(key, cpu), _needs(strategy))
     return _to_default_device(params)
+
+
+def _host_cpu():
+    """The host CPU device when the default backend is an accelerator; None on the CPU itself, or
+    where JAX_PLATFORMS leaves no cpu platform."""
+    if jax.default_backend() == "cpu":
+        return None
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
 
 
 def _to_default_device(tree):
