@@ -30,6 +30,7 @@ run() {  # run TAG MIN_SECONDS_LEFT XLA_FLAGS ARGS...
 }
 run default 150 "" --batch 1 --wm-variants f32,bf16,bf16+unroll
 run cmdbuf 120 "$CB" --batch 1 --wm-variants bf16,bf16+unroll
-run batch16 90 "" --batch 16 --wm-variants bf16+unroll
+# batch 1 beside 16 in one process: the 3x target is a ratio, so both come from the same machine
+run batch16 120 "" --batch 1,16 --wm-variants bf16+unroll
 run cmdbuf_b16 90 "$CB" --batch 16 --wm-variants bf16
 ls -la "$OUT_DIR"
