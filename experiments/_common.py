@@ -61,7 +61,70 @@ def result_file(args, name: str, ext: str | None = None) -> str:
 
 
 def runs_dir(args) -> str:
-    return args.runs or os.path.join(HERE, "results", f"runs_{args.preset}")
+    """The folder of per-run JSONs, with the runs its archive ships unpacked into it."""
+    folder = args.runs or os.path.join(HERE, "results", f"runs_{args.preset}")
+    unpack_runs(folder)
+    return folder
+
+
+def runs_archive(folder: str) -> str:
+    return os.path.normpath(folder) + ".txz"
+
+
+def unpack_runs(folder: str) -> int:
+    """Extract the runs of `<folder>.txz` that `folder` lacks; never overwrites a run there (a
+    rerun's or --force's newer JSON wins). The finished runs ship as xz archives, not loose JSONs
+    (15 MB -> 1.5 MB): a device call carries the whole tracked tree, 64 MiB at most. Returns the
+    number of runs extracted."""
+    import tarfile
+
+    archive = runs_archive(folder)
+    if not os.path.exists(archive):
+        return 0
+    parent, name = os.path.split(os.path.normpath(folder))
+    n = 0
+    with tarfile.open(archive, "r:xz") as tar:
+        for m in tar.getmembers():
+            parts = m.name.split("/")
+            if not m.isfile() or parts[0] != name or ".." in parts:
+                continue  # only regular files under <name>/
+            dest = os.path.join(parent, m.name)
+            if os.path.exists(dest):
+                continue
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
+            data = tar.extractfile(m).read()
+            tmp = dest + ".tmp"
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, dest)  # a run file is whole or absent, as the sweep writes them
+            n += 1
+    if n:
+        print(f"unpacked {n} runs from {os.path.relpath(archive)}", file=sys.stderr)
+    return n
+
+
+def pack_runs(folder: str) -> str:
+    """Write every JSON of `folder` into `<folder>.txz` (sorted, fixed mtimes, so an unchanged
+    folder packs to the same bytes); atomic. Run `python experiments/pack_runs.py FOLDER` after a
+    sweep adds runs that should ship."""
+    import io
+    import tarfile
+
+    parent, name = os.path.split(os.path.normpath(folder))
+    files = sorted(f for f in os.listdir(folder) if f.endswith(".json"))
+    if not files:
+        raise SystemExit(f"no run JSONs in {folder}")
+    archive = runs_archive(folder)
+    tmp = archive + ".tmp"
+    with tarfile.open(tmp, "w:xz", preset=9) as tar:
+        for f in files:
+            with open(os.path.join(folder, f), "rb") as fh:
+                data = fh.read()
+            info = tarfile.TarInfo(f"{name}/{f}")
+            info.size, info.mtime, info.mode = len(data), 0, 0o644
+            tar.addfile(info, io.BytesIO(data))
+    os.replace(tmp, archive)
+    return archive
 
 
 def sweep(args, methods: list[tuple[str, str | None]]):

@@ -155,3 +155,73 @@ def test_result_file_tag_and_shrink_png(tmp_path):
     assert out.shape == img.shape and os.path.getsize(path) < before
     assert np.abs(out.astype(int) - img.astype(int)).max() <= 8  # palette error on antialiased text only
     assert (out[20:100, 20:60] == (31, 119, 180)).all()
+
+
+def test_runs_archive_round_trip_fills_only_missing_runs(tmp_path):
+    """The shipped runs are an xz archive beside their folder: pack -> unpack restores a fresh
+    clone's folder byte for byte, never overwrites a run already there, and ignores members
+    outside the folder; runs_dir unpacks on its own."""
+    import argparse
+    import tarfile
+
+    import _common
+
+    folder = tmp_path / "runs_x"
+    folder.mkdir()
+    runs = {f"m_town0{i}_s0.json": json.dumps({"i": i, "area_m2": 100.0 * i}) for i in range(1, 4)}
+    for name, text in runs.items():
+        (folder / name).write_text(text)
+    (folder / "notes.txt").write_text("not a run")
+    archive = _common.pack_runs(str(folder))
+    assert archive == str(folder) + ".txz"
+    first = open(archive, "rb").read()
+    assert _common.pack_runs(str(folder)) == archive and open(archive, "rb").read() == first  # deterministic
+    with tarfile.open(archive, "r:xz") as tar:
+        assert sorted(tar.getnames()) == sorted(f"runs_x/{n}" for n in runs)
+
+    # a fresh clone: no folder -> every run comes back, identical
+    import shutil
+    shutil.rmtree(folder)
+    args = argparse.Namespace(runs=str(folder), preset="cpu")
+    assert _common.runs_dir(args) == str(folder)
+    assert {p.name: p.read_text() for p in folder.iterdir()} == runs
+    assert not list(folder.glob("*.tmp"))
+
+    # a rerun's newer result stays; a deleted one returns; nothing to do -> 0
+    (folder / "m_town01_s0.json").write_text("newer")
+    (folder / "m_town02_s0.json").unlink()
+    assert _common.unpack_runs(str(folder)) == 1
+    assert (folder / "m_town01_s0.json").read_text() == "newer"
+    assert (folder / "m_town02_s0.json").read_text() == runs["m_town02_s0.json"]
+    assert _common.unpack_runs(str(folder)) == 0
+
+    # members outside <folder name>/ are skipped
+    import io
+    with tarfile.open(archive, "w:xz") as tar:
+        for name in ("other/evil.json", "runs_x/../evil.json", "runs_x/ok.json"):
+            info = tarfile.TarInfo(name)
+            info.size = 2
+            tar.addfile(info, io.BytesIO(b"{}"))
+    assert _common.unpack_runs(str(folder)) == 1
+    assert (folder / "ok.json").exists() and not (tmp_path / "evil.json").exists()
+    assert not (tmp_path / "other").exists()
+    assert _common.unpack_runs(str(tmp_path / "no_archive")) == 0
+
+
+def test_shipped_run_archives_hold_whole_runs():
+    """Every shipped archive unpacks to run JSONs that the sweep's reader understands."""
+    import tarfile
+
+    import _common
+
+    results = os.path.join(os.path.dirname(_common.__file__), "results")
+    archives = [f for f in os.listdir(results) if f.startswith("runs_") and f.endswith(".txz")]
+    assert "runs_cpu.txz" in archives and "runs_cpu_300.txz" in archives
+    for a in archives:
+        with tarfile.open(os.path.join(results, a), "r:xz") as tar:
+            members = [m for m in tar.getmembers() if m.isfile()]
+            assert len(members) >= 15
+            for m in members[:: max(1, len(members) // 10)]:
+                run = json.loads(tar.extractfile(m).read())
+                assert {"method", "town", "seed", "metrics", "config"} <= set(run)
+                assert run["metrics"]["area_m2"] >= 0
