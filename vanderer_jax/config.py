@@ -3,7 +3,8 @@
 Every config is a frozen dataclass (hashable, so it can be a static argument of `jax.jit`).
 Each validates itself in `__post_init__` and raises `ValueError` with a message that says what
 was expected. Presets bundle them: `paper` (the paper's sizes, meant for a GPU), `cpu` (small
-enough for real-time guidance on a 2-core CPU), `tiny` (tests).
+enough for real-time guidance on a 2-core CPU), `cpu_fast` (the cpu nets, a cheaper world-model
+rollout and database: about half the step), `tiny` (tests).
 """
 
 from __future__ import annotations
@@ -337,6 +338,19 @@ def _cpu() -> Preset:
     )
 
 
+def _cpu_fast() -> Preset:
+    # The cpu preset's nets and shipped weights with a cheaper step, for sweeps and robots where
+    # it must be short: ONE world-model jump to the final state (rollout_stride = H, DESIGN's
+    # cheap-preset option; offset 8 is within the world model's training range) with 2 DDIM steps
+    # (2 net calls per candidate instead of 2 x 3), and a database of 64 entries, one every 4
+    # calls (the same 256-call span as the cpu preset's 128 every 2, half the matching).
+    # benchmarks/preset_ab.py, 2-core AMD EPYC VM, session 11: 0.52x the cpu preset's step.
+    base = _cpu()
+    return base.replace(name="cpu_fast", world_model={"sample_steps": 2},
+                        guidance={"rollout_stride": base.policy.horizon, "db_capacity": 64,
+                                  "db_stride": 4})
+
+
 def _tiny() -> Preset:
     # For tests: everything tiny, compiles in seconds.
     return Preset(
@@ -355,7 +369,7 @@ def _tiny() -> Preset:
     )
 
 
-PRESETS = {"paper": _paper, "cpu": _cpu, "tiny": _tiny}
+PRESETS = {"paper": _paper, "cpu": _cpu, "cpu_fast": _cpu_fast, "tiny": _tiny}
 
 
 def get_preset(name: str) -> Preset:
