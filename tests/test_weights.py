@@ -54,6 +54,26 @@ def test_shipped_weights_load_with_their_configs():
         assert params.world_model is not None
 
 
+def test_cpu_fast_is_the_cpu_nets_with_a_cheaper_step():
+    """cpu_fast runs the shipped cpu weights: its nets' configs equal the cpu preset's, it differs
+    only in inference knobs (one world-model jump, fewer DDIM steps, a smaller database over the
+    same span of calls), and the weights load into it."""
+    fast = get_preset("cpu_fast")
+    for section in ("vae", "policy", "nomad", "env"):
+        assert getattr(fast, section) == getattr(CPU, section), section
+    wm_diff = {f for f in CPU.world_model.__dataclass_fields__
+               if getattr(fast.world_model, f) != getattr(CPU.world_model, f)}
+    assert wm_diff == {"sample_steps"} <= set(CPU.world_model.INFERENCE_ONLY)
+    g, gc = fast.guidance, CPU.guidance
+    assert g.rollout_stride == fast.policy.horizon  # one jump
+    assert g.db_capacity * g.db_stride == gc.db_capacity * gc.db_stride  # the same span of calls
+    assert g.db_capacity < gc.db_capacity
+    if "world_model" in SHIPPED:
+        params, cfg, _ = pretrained.load_params(fast, "vanderer", town="town01")
+        assert cfg.name == "cpu_fast" and cfg.world_model.sample_steps == 2
+        assert params.world_model is not None
+
+
 def test_a_config_mismatch_names_the_file():
     tmpl = pretrained.random_params(get_preset("tiny"), jax.random.key(0), "random")
     with pytest.raises(ValueError, match="policy"):
