@@ -32,7 +32,7 @@ import time
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="tiny", help="paper | cpu | tiny")
+    p.add_argument("--preset", default="tiny", help="paper | cpu | cpu_fast | tiny")
     p.add_argument("--strategy", default="vanderer")
     p.add_argument("--towns", default="town01", help="comma list; several -> one multi-town batch")
     p.add_argument("--batch", type=int, default=8, help="environments (runs) in the sweep batch")

@@ -28,7 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def parser(desc: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=desc)
-    p.add_argument("--preset", default="cpu", help="paper | cpu | tiny")
+    p.add_argument("--preset", default="cpu", help="paper | cpu | cpu_fast | tiny")
     p.add_argument("--towns", default=",".join(TOWNS))
     p.add_argument("--seeds", default=",".join(map(str, SEEDS)))
     p.add_argument("--calls", type=int, default=None, help="override the per-town policy calls")

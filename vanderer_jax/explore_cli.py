@@ -30,7 +30,7 @@ def add_arguments(p):
                    help=f"guidance strategy: {', '.join(STRATEGIES)} (aliases: {', '.join(METHOD_ALIASES)})")
     p.add_argument("--calls", type=int, default=300, help="policy calls (20 simulation steps each)")
     p.add_argument("--seed", type=int, default=0, help="start pose and sampling seed")
-    p.add_argument("--preset", default="cpu", help="paper | cpu | tiny")
+    p.add_argument("--preset", default="cpu", help="paper | cpu | cpu_fast | tiny")
     p.add_argument("--cost", default=None,
                    help="VCM cost override COST[+DESCRIPTOR]: paper | match_fraction | unmatched_far | aligned_l2, "
                         "optionally +neighbourhood | +position (bare COST: per-patch descriptor; 'paper' is the "

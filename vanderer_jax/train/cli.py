@@ -30,7 +30,7 @@ NETS = ("vae", "policy", "nomad", "world_model")
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("net", choices=NETS)
-    p.add_argument("--preset", default="cpu", help="paper | cpu | tiny")
+    p.add_argument("--preset", default="cpu", help="paper | cpu | cpu_fast | tiny")
     p.add_argument("--data", required=True, help="data directory written by `vanderer collect`")
     p.add_argument("--out", required=True, help="weights directory")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (total, resume included)")
