@@ -344,7 +344,9 @@ def _cpu_fast() -> Preset:
     # cheap-preset option; offset 8 is within the world model's training range) with 2 DDIM steps
     # (2 net calls per candidate instead of 2 x 3), and a database of 64 entries, one every 4
     # calls (the same 256-call span as the cpu preset's 128 every 2, half the matching).
-    # benchmarks/preset_ab.py, 2-core AMD EPYC VM, session 11: 0.52x the cpu preset's step.
+    # 2-core AMD EPYC VM, session 11: 213 ms median (cpu preset: 414 ms; benchmarks/preset_ab.py:
+    # paired 0.52x). Table I (100 calls, 5 towns x 3 start poses): VANDERER 1608 m^2 average area,
+    # NoMaD* 1606 (paired +1 +- 66 m^2): with one blurry jump, guidance gains nothing here.
     base = _cpu()
     return base.replace(name="cpu_fast", world_model={"sample_steps": 2},
                         guidance={"rollout_stride": base.policy.horizon, "db_capacity": 64,
