@@ -25,3 +25,37 @@ def paired_summary(wall: dict, ref) -> dict:
     r = np.asarray(wall[ref])
     return {n: {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
                 "paired_ratio": float(np.median(np.asarray(t) / r))} for n, t in wall.items()}
+
+
+def warm_step(compiled, args):
+    """(compiled, args as a list) after one call: the memory (args[2]) is the call's output, as in
+    a drive, so the timed calls see a database that has been written to."""
+    import jax
+
+    args = list(args)
+    out = compiled(*args)
+    jax.block_until_ready(out)
+    args[2] = out[1]
+    return compiled, args
+
+
+def interleaved_steps(variants: dict, rounds: int):
+    """Time compiled guided steps {name: (compiled, args)} interleaved (`interleaved_ms`), each
+    call threading its memory into the next. Returns (wall ms per name, CPU seconds the VM's host
+    stole meanwhile, or None where /proc/stat has no steal)."""
+    import jax
+
+    from vanderer_jax.machine import cpu_steal_s
+
+    def call(name):
+        c, args = variants[name]
+
+        def run():
+            out = c(*args)
+            jax.block_until_ready(out)
+            args[2] = out[1]  # the memory carries on, as in a drive
+        return run
+
+    steal0 = cpu_steal_s()
+    times = interleaved_ms({n: call(n) for n in variants}, rounds)
+    return times, (None if steal0 is None else cpu_steal_s() - steal0)

@@ -18,13 +18,11 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import jax  # noqa: E402
-
 import guidance_latency as gl  # noqa: E402
-from _ab import interleaved_ms, paired_summary  # noqa: E402
+from _ab import interleaved_steps, paired_summary, warm_step  # noqa: E402
 from vanderer_jax import matching  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
-from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
+from vanderer_jax.machine import machine_name  # noqa: E402
 
 
 def main(argv=None):
@@ -45,27 +43,12 @@ def main(argv=None):
         for b in pbs:
             matching.CPU_PAIR_BATCH_BYTES = b * per_pair  # read when the step is traced
             c, args, comp, _ = gl.compile_step(params, cfg, 1)
-            args = list(args)
-            out = c(*args)
-            jax.block_until_ready(out)
-            args[2] = out[1]
-            variants[b] = (c, args)
+            variants[b] = warm_step(c, args)
             print(f"pair_batch={b}: compiled in {comp:.1f} s", flush=True)
     finally:
         matching.CPU_PAIR_BATCH_BYTES = saved
 
-    def call(b):
-        c, args = variants[b]
-
-        def run():
-            out = c(*args)
-            jax.block_until_ready(out)
-            args[2] = out[1]  # the memory carries on, as in a drive
-        return run
-
-    steal0 = cpu_steal_s()
-    times = interleaved_ms({b: call(b) for b in pbs}, a.rounds)
-    steal = None if steal0 is None else cpu_steal_s() - steal0
+    times, steal = interleaved_steps(variants, a.rounds)
     ref = pbs[0]
     print(f"device {machine_name()}, preset {a.preset}, guided step, {a.rounds} rounds")
     res = paired_summary(times, ref)

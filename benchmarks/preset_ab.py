@@ -20,12 +20,10 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import jax  # noqa: E402
-
 import guidance_latency as gl  # noqa: E402
-from _ab import interleaved_ms, paired_summary  # noqa: E402
+from _ab import interleaved_steps, paired_summary, warm_step  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
-from vanderer_jax.machine import cpu_steal_s, machine_name  # noqa: E402
+from vanderer_jax.machine import machine_name  # noqa: E402
 
 
 def parse_variant(spec: str):
@@ -59,25 +57,10 @@ def main(argv=None):
     variants = {}
     for s, cfg in cfgs.items():
         c, args, comp, flops = gl.compile_step(params, cfg, 1)
-        args = list(args)
-        out = c(*args)
-        jax.block_until_ready(out)
-        args[2] = out[1]
-        variants[s] = (c, args)
+        variants[s] = warm_step(c, args)
         print(f"{s}: compiled in {comp:.1f} s, {flops / 1e9:.2f} GFLOP (XLA)", flush=True)
 
-    def call(s):
-        c, args = variants[s]
-
-        def run():
-            out = c(*args)
-            jax.block_until_ready(out)
-            args[2] = out[1]  # the memory carries on, as in a drive
-        return run
-
-    steal0 = cpu_steal_s()
-    times = interleaved_ms({s: call(s) for s in specs}, a.rounds)
-    steal = None if steal0 is None else cpu_steal_s() - steal0
+    times, steal = interleaved_steps(variants, a.rounds)
     res = paired_summary(times, specs[0])
     print(f"device {machine_name()}, guided step, batch 1, {a.rounds} rounds")
     for s in specs:

@@ -59,3 +59,28 @@ def test_matching_ab_pair_batches_agree(tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "matching_ab.py"), "--pair-batches",
                         "0"], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "positive" in r.stderr
+
+
+def test_preset_ab_times_variants_and_parses_overrides(tmp_path):
+    """benchmarks/preset_ab.py: variants are presets with SECTION.FIELD=VALUE overrides, the first
+    is the reference (paired ratio 1), and a malformed override is refused with its text."""
+    import json
+
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import preset_ab
+
+    cfg = preset_ab.parse_variant("tiny:guidance.db_capacity=4,world_model.sample_steps=1")
+    assert cfg.name == "tiny" and cfg.guidance.db_capacity == 4 and cfg.world_model.sample_steps == 1
+    assert cfg.guidance.strategy == "vanderer" and cfg.guidance.variance_threshold == 0.0
+    import pytest
+    with pytest.raises(SystemExit, match="db_capacity"):
+        preset_ab.parse_variant("tiny:db_capacity=4")
+    with pytest.raises(ValueError, match="db_capacity"):
+        preset_ab.parse_variant("tiny:guidance.db_capacity=0")  # the config's own validation
+
+    out = tmp_path / "ab.json"
+    preset_ab.main(["--variants", "tiny;tiny:guidance.db_capacity=4", "--rounds", "2", "--out", str(out)])
+    d = json.load(open(out))
+    assert list(d["results"]) == ["tiny", "tiny:guidance.db_capacity=4"]
+    assert d["results"]["tiny"]["paired_ratio"] == 1.0
+    assert all(len(t) == 2 and min(t) > 0 for t in d["times_ms"].values())
