@@ -59,3 +59,25 @@ def interleaved_steps(variants: dict, rounds: int):
     steal0 = cpu_steal_s()
     times = interleaved_ms({n: call(n) for n in variants}, rounds)
     return times, (None if steal0 is None else cpu_steal_s() - steal0)
+
+
+def report(title: str, times: dict, ref, steal, out: str | None, args: dict, label=str) -> dict:
+    """Print each variant's median, p90 and paired ratio against `ref` (and the steal); write the
+    JSON to `out` if given. Returns `paired_summary`'s dict."""
+    import json
+
+    from vanderer_jax.machine import machine_name
+
+    res = paired_summary(times, ref)
+    print(f"device {machine_name()}, {title}")
+    for n in times:
+        print(f"  {label(n):<50} median {res[n]['median_ms']:7.1f} ms  p90 {res[n]['p90_ms']:7.1f}  "
+              f"paired ratio vs {label(ref)}: {res[n]['paired_ratio']:.3f}")
+    if steal is not None:
+        print(f"  CPU time stolen by the VM's host: {steal:.1f} s")
+    if out:
+        with open(out, "w") as f:
+            json.dump({"machine": machine_name(), "args": args, "results": res, "times_ms": times,
+                       "cpu_steal_s": steal}, f)
+        print(f"wrote {out}")
+    return res

@@ -11,7 +11,6 @@ Random nets of the preset's sizes, full database (as `guidance_latency.py`).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -19,10 +18,9 @@ sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import guidance_latency as gl  # noqa: E402
-from _ab import interleaved_steps, paired_summary, warm_step  # noqa: E402
+from _ab import interleaved_steps, report, warm_step  # noqa: E402
 from vanderer_jax import matching  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
-from vanderer_jax.machine import machine_name  # noqa: E402
 
 
 def main(argv=None):
@@ -49,20 +47,8 @@ def main(argv=None):
         matching.CPU_PAIR_BATCH_BYTES = saved
 
     times, steal = interleaved_steps(variants, a.rounds)
-    ref = pbs[0]
-    print(f"device {machine_name()}, preset {a.preset}, guided step, {a.rounds} rounds")
-    res = paired_summary(times, ref)
-    for b in pbs:
-        print(f"  pair_batch={b}: median {res[b]['median_ms']:7.1f} ms  p90 {res[b]['p90_ms']:7.1f}  "
-              f"paired ratio vs {ref}: {res[b]['paired_ratio']:.3f}")
-    if steal is not None:
-        print(f"  CPU time stolen by the VM's host: {steal:.1f} s")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump({"machine": machine_name(), "args": vars(a), "results": res, "times_ms": times,
-                       "cpu_steal_s": steal}, f)
-        print(f"wrote {a.out}")
-
+    report(f"preset {a.preset}, guided step, {a.rounds} rounds", times, pbs[0], steal, a.out, vars(a),
+           label=lambda b: f"pair_batch={b}")
 
 if __name__ == "__main__":
     main()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import json
 import os
 import sys
 
@@ -21,9 +20,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import guidance_latency as gl  # noqa: E402
-from _ab import interleaved_steps, paired_summary, warm_step  # noqa: E402
+from _ab import interleaved_steps, report, warm_step  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
-from vanderer_jax.machine import machine_name  # noqa: E402
 
 
 def parse_variant(spec: str):
@@ -61,19 +59,7 @@ def main(argv=None):
         print(f"{s}: compiled in {comp:.1f} s, {flops / 1e9:.2f} GFLOP (XLA)", flush=True)
 
     times, steal = interleaved_steps(variants, a.rounds)
-    res = paired_summary(times, specs[0])
-    print(f"device {machine_name()}, guided step, batch 1, {a.rounds} rounds")
-    for s in specs:
-        print(f"  {s:<50} median {res[s]['median_ms']:7.1f} ms  p90 {res[s]['p90_ms']:7.1f}  "
-              f"paired ratio vs {specs[0]}: {res[s]['paired_ratio']:.3f}")
-    if steal is not None:
-        print(f"  CPU time stolen by the VM's host: {steal:.1f} s")
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump({"machine": machine_name(), "args": vars(a), "results": res, "times_ms": times,
-                       "cpu_steal_s": steal}, f)
-        print(f"wrote {a.out}")
-
+    report(f"guided step, batch 1, {a.rounds} rounds", times, specs[0], steal, a.out, vars(a))
 
 if __name__ == "__main__":
     main()
