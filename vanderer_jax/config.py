@@ -346,7 +346,8 @@ def _cpu_fast() -> Preset:
     # calls (the same 256-call span as the cpu preset's 128 every 2, half the matching).
     # 2-core AMD EPYC VM, session 11: 213 ms median (cpu preset: 414 ms; benchmarks/preset_ab.py:
     # paired 0.52x). Table I (100 calls, 5 towns x 3 start poses): VANDERER 1608 m^2 average area,
-    # NoMaD* 1606 (paired +1 +- 66 m^2): with one blurry jump, guidance gains nothing here.
+    # NoMaD* 1606 (paired +1 +- 66 m^2; the cpu preset, same code: 1674, +66 +- 41 over this):
+    # with one blurry jump, guidance gains nothing here.
     base = _cpu()
     return base.replace(name="cpu_fast", world_model={"sample_steps": 2},
                         guidance={"rollout_stride": base.policy.horizon, "db_capacity": 64,
