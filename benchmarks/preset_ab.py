@@ -61,5 +61,6 @@ def main(argv=None):
     times, steal = interleaved_steps(variants, a.rounds)
     report(f"guided step, batch 1, {a.rounds} rounds", times, specs[0], steal, a.out, vars(a))
 
+
 if __name__ == "__main__":
     main()
