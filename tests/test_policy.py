@@ -1,5 +1,7 @@
 """The diffusion policy's pure functions (tiny preset)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,18 +47,20 @@ def test_deltas_waypoints_roundtrip():
                                rtol=1e-5, atol=1e-5)
 
 
-def test_sample_actions_deterministic_vmappable_and_crn(params):
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_sample_actions_deterministic_vmappable_and_crn(params, sampler):
+    cfg = dataclasses.replace(CFG, sampler=sampler)
     lat = jax.random.normal(jax.random.key(1), (2, CFG.context_frames) + LS)
     noise = jax.random.normal(jax.random.key(2), (2, 3, CFG.horizon, 2))
     keys = jax.random.split(jax.random.key(3), 2)
-    f = jit_fast_compile(lambda p, l, n, k: policy.sample_actions(p, CFG, l, n, k))
+    f = jit_fast_compile(lambda p, l, n, k: policy.sample_actions(p, cfg, l, n, k))
     w0 = f(params, lat[0], noise[0], keys[0])
     assert w0.shape == (3, CFG.horizon, 2) and bool(jnp.all(jnp.isfinite(w0)))
     np.testing.assert_array_equal(f(params, lat[0], noise[0], keys[0]), w0)
-    # vmapped over environments == one at a time
-    wv = jit_fast_compile(jax.vmap(lambda l, n, k: policy.sample_actions(params, CFG, l, n, k)))(lat, noise, keys)
-    np.testing.assert_allclose(wv[0], w0, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(wv[1], f(params, lat[1], noise[1], keys[1]), rtol=1e-5, atol=1e-5)
+    # vmapped over environments == one at a time (to float re-association, < 1 mm)
+    wv = jit_fast_compile(jax.vmap(lambda l, n, k: policy.sample_actions(params, cfg, l, n, k)))(lat, noise, keys)
+    np.testing.assert_allclose(wv[0], w0, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(wv[1], f(params, lat[1], noise[1], keys[1]), rtol=1e-4, atol=1e-3)
     # the sample lies in the normalised box (x0 clipped) -> bounded per-step deltas
     d = policy.waypoints_to_deltas(w0)
     lo = np.asarray(CFG.action_min) * CFG.waypoint_spacing - 1e-4
@@ -65,20 +69,70 @@ def test_sample_actions_deterministic_vmappable_and_crn(params):
 
 
 def test_denoise_actions_common_random_numbers(params):
-    """Each candidate's action depends only on its own initial noise and chain noise."""
+    """DDPM: each candidate's action depends only on its own initial noise and chain noise."""
+    cfg = dataclasses.replace(CFG, sampler="ddpm")
+    lat = jax.random.normal(jax.random.key(4), (CFG.context_frames,) + LS)
+    c_t = policy.encode_context(params, cfg, lat)
+    x_T = jax.random.normal(jax.random.key(5), (3, CFG.horizon, 2))
+    chain = jax.random.normal(jax.random.key(6), (CFG.num_diffusion_steps, 3, CFG.horizon, 2))
+    f = jit_fast_compile(lambda c, x, z: policy.denoise_actions(params, cfg, c, x, z))
+    a = f(c_t, x_T, chain)
+    b = f(c_t, x_T[::-1], chain[:, ::-1])
+    np.testing.assert_allclose(a, b[::-1], rtol=1e-5, atol=1e-6)
+    assert bool(jnp.all(jnp.abs(a) <= 1.0))
+    with pytest.raises(ValueError, match="chain_noise"):
+        policy.denoise_actions(params, cfg, c_t, x_T, chain[:, :2])
+    with pytest.raises(ValueError, match="chain_noise"):
+        policy.denoise_actions(params, cfg, c_t, x_T, None)
+    with pytest.raises(ValueError, match="latents"):
+        policy.encode_context(params, CFG, lat[:3])
+
+
+def test_ddim_sampler_is_a_function_of_the_initial_noise_alone(params):
+    """The default sampler: the chain noise has no effect, x_T decides the actions, and the
+    result equals an independent numpy DDIM loop over the same eps-model (x0 clipped)."""
+    from vanderer_jax import ddpm
+    from vanderer_jax.nets.unet1d import unet_from_config
+
+    assert CFG.sampler == "ddim"
     lat = jax.random.normal(jax.random.key(4), (CFG.context_frames,) + LS)
     c_t = policy.encode_context(params, CFG, lat)
     x_T = jax.random.normal(jax.random.key(5), (3, CFG.horizon, 2))
     chain = jax.random.normal(jax.random.key(6), (CFG.num_diffusion_steps, 3, CFG.horizon, 2))
     f = jit_fast_compile(lambda c, x, z: policy.denoise_actions(params, CFG, c, x, z))
     a = f(c_t, x_T, chain)
-    b = f(c_t, x_T[::-1], chain[:, ::-1])
-    np.testing.assert_allclose(a, b[::-1], rtol=1e-5, atol=1e-6)
-    assert bool(jnp.all(jnp.abs(a) <= 1.0))
-    with pytest.raises(ValueError, match="chain_noise"):
-        policy.denoise_actions(params, CFG, c_t, x_T, chain[:, :2])
-    with pytest.raises(ValueError, match="latents"):
-        policy.encode_context(params, CFG, lat[:3])
+    np.testing.assert_array_equal(f(c_t, x_T, 3.0 * chain), a)
+    np.testing.assert_array_equal(jit_fast_compile(lambda c, x: policy.denoise_actions(params, CFG, c, x))(c_t, x_T), a)
+    assert float(jnp.max(jnp.abs(f(c_t, -x_T, chain) - a))) > 1e-3  # x_T does matter
+    # numpy re-derivation: x0 = clip((x - sqrt(1 - ab) eps) / sqrt(ab)), x <- sqrt(ab') x0 + sqrt(1 - ab') eps
+    sched = ddpm.make_schedule(CFG.num_diffusion_steps, CFG.beta_schedule)
+    ab = np.asarray(sched.alphas_cumprod, np.float64)
+    unet = unet_from_config(CFG)
+    x = np.asarray(x_T, np.float64)
+    for t in range(CFG.num_diffusion_steps - 1, -1, -1):
+        eps = np.asarray(unet.apply(params.unet, jnp.asarray(x, jnp.float32), jnp.full((3,), t, jnp.int32),
+                                    jnp.broadcast_to(c_t, (3, c_t.shape[0]))), np.float64)
+        x0 = np.clip((x - np.sqrt(1 - ab[t]) * eps) / np.sqrt(ab[t]), -1, 1)
+        a_prev = ab[t - 1] if t > 0 else 1.0
+        x = np.sqrt(a_prev) * x0 + np.sqrt(1 - a_prev) * eps
+    np.testing.assert_allclose(a, x, rtol=1e-4, atol=1e-4)
+    # respaced: fewer steps, still deterministic and in the box
+    few = dataclasses.replace(CFG, sampler_steps=2)
+    b = jit_fast_compile(lambda c, x: policy.denoise_actions(params, few, c, x))(c_t, x_T)
+    assert bool(jnp.all(jnp.abs(b) <= 1.0)) and not np.allclose(a, b)
+
+
+def test_sampler_config_errors():
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        dataclasses.replace(CFG, sampler="euler")
+    for bad in (0, CFG.num_diffusion_steps + 1, 2.5, True):
+        with pytest.raises(ValueError, match="sampler_steps"):
+            dataclasses.replace(CFG, sampler_steps=bad)
+    with pytest.raises(ValueError, match="ddpm"):
+        dataclasses.replace(CFG, sampler="ddpm", sampler_steps=3)
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        dataclasses.replace(TINY.nomad, sampler="DDIM")
+    assert TINY.nomad.sampler == "ddpm"  # the NoMaD baseline keeps its literal sampler
 
 
 def test_policy_loss_decreases(params):

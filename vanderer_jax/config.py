@@ -27,6 +27,12 @@ STRATEGIES = (
     "oracle_novelty",  # diagnostic: candidates scored by true geometric novelty
 )
 
+# How the diffusion policies turn an initial noise x_T into actions (PolicyConfig / NoMaDConfig
+# `.sampler`): "ddim" is deterministic DDIM (eta = 0) over the trained epsilon-model, so x_T alone
+# decides the plan and CEM over x_T steers it; "ddpm" is the literal DDPM chain (diffusers'
+# DDPMScheduler step for step), whose per-step noise decides the mode at K = 10.
+SAMPLERS = ("ddim", "ddpm")
+
 COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
 # What one latent patch is described by when patches are matched (matching.patch_descriptors):
 # "patch" its own c channels (the paper's per-patch descriptor, on our 4-channel latents),
@@ -62,6 +68,20 @@ def _positive(obj, *names: str) -> None:
     for n in names:
         v = getattr(obj, n)
         _check(v > 0, f"{type(obj).__name__}.{n} must be > 0, got {v!r}")
+
+
+def _check_sampler(cfg) -> None:
+    """`sampler` in SAMPLERS; `sampler_steps` None (= K) or an int in [1, K] (DDPM runs all K)."""
+    name = type(cfg).__name__
+    _check(cfg.sampler in SAMPLERS, f"{name}.sampler must be one of {SAMPLERS}, got {cfg.sampler!r}")
+    k, n = cfg.num_diffusion_steps, cfg.sampler_steps
+    if n is None:
+        return
+    _check(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= k,
+           f"{name}.sampler_steps must be None or an int in [1, num_diffusion_steps={k}], got {n!r}")
+    _check(cfg.sampler == "ddim" or n == k,
+           f"{name}.sampler_steps={n}: the 'ddpm' sampler runs all num_diffusion_steps={k} steps "
+           "(respacing is for 'ddim')")
 
 
 @dataclass(frozen=True)
@@ -114,10 +134,17 @@ class PolicyConfig:
     action_max: tuple[float, float] = (5.0, 4.0)
     mlp_ratio: float = 4.0  # context transformer feed-forward width / width
     cond_predict_scale: bool = False  # FiLM scale + bias (True) or bias only (diffusion_policy's default)
+    # Inference only (SAMPLERS): deterministic DDIM by default, so that the initial noise that
+    # guidance optimises is what decides the plan; `sampler_steps` (None = K) respaces it.
+    sampler: str = "ddim"
+    sampler_steps: int | None = None
+
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sampler", "sampler_steps")
 
     def __post_init__(self):
         _positive(self, "context_frames", "horizon", "patch_size", "width", "depth", "heads",
                   "kernel_size", "n_groups", "num_diffusion_steps", "waypoint_spacing", "mlp_ratio")
+        _check_sampler(self)
         down = 2 ** (len(self.down_dims) - 1)
         _check(self.horizon % down == 0,
                f"PolicyConfig.horizon={self.horizon} must be divisible by {down} "
@@ -156,10 +183,16 @@ class NoMaDConfig:
     action_min: tuple[float, float] = (-2.5, -4.0)
     action_max: tuple[float, float] = (5.0, 4.0)
     cond_predict_scale: bool = False  # NoMaD's UNet: FiLM bias only
+    # NoMaD keeps its own literal DDPM sampler, as the paper's baseline does ("ddim" selectable)
+    sampler: str = "ddpm"
+    sampler_steps: int | None = None
+
+    INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sampler", "sampler_steps")
 
     def __post_init__(self):
         _positive(self, "context_frames", "horizon", "image_size", "encoding_size", "depth", "heads",
                   "num_diffusion_steps", "num_samples", "width_mult", "depth_mult")
+        _check_sampler(self)
         down = 2 ** (len(self.down_dims) - 1)
         _check(self.horizon % down == 0, f"NoMaDConfig.horizon={self.horizon} must be divisible by {down}")
 
@@ -333,7 +366,10 @@ def _cpu() -> Preset:
                           down_dims=(32, 64, 128), time_embed_dim=128),
         # small enough to train in ~25 min on the CPU; the shipped one was trained on an H100
         world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3, unroll=True),
-        guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=1, rollout_stride=4,
+        # top_r = 2 of N = 16 keeps the paper's elite fraction (4 of 32): with 4 of 16 one CEM
+        # iteration moved the executed plan to a rewarded side in 84 % of keys, with 2 in 94 %
+        # (tests/test_steering.py's junction state)
+        guidance=GuidanceConfig(num_candidates=16, top_r=2, cem_iters=1, rollout_stride=4,
                                 db_capacity=128),
     )
 

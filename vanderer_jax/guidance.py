@@ -1,11 +1,17 @@
 """One guided step of VANDERER and of every baseline / ablation, as ONE jitted pure function.
 
 `guided_step(params, cfg, frames, memory, key) -> (waypoints, memory, info)` does DESIGN.md
-section 1 steps 1-6: VAE encode of the context frames (or of the newest frame only, see below), context transformer, N initial noises from
-the persistent CEM distribution, K-step DDPM for all candidates (common random numbers per
-candidate, so noise -> action is a deterministic map), world-model rollout of all candidates,
-curiosity (VCM) novelty of the final predicted latents against the database, L CEM iterations
-with a variance gate, the executed sample, the database insert and the periodic reset.
+section 1 steps 1-6: VAE encode of the context frames (or of the newest frame only, see below),
+context transformer, N initial noises from the persistent CEM distribution, the policy's sampler
+for all candidates, world-model rollout of all candidates, curiosity (VCM) novelty of the final
+predicted latents against the database, L CEM iterations with a variance gate, the executed
+sample, the database insert and the periodic reset.
+
+The sampler (`cfg.policy.sampler`) is deterministic DDIM by default: the initial noise x_T alone
+decides a candidate's plan, so the executed noise, drawn from the refitted distribution, goes
+through the same map as the candidates did and CEM moves the executed plan. With the literal
+"ddpm" sampler the per-step chain noise decides the mode at K = 10 (x_{K-1} = 0.155 x0_hat +
+0.031 x_T + 0.987 z), so CEM over x_T cannot steer it; it is kept for the literal comparison.
 
 The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share this one function:
 
@@ -337,7 +343,7 @@ def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
 
 
 def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,
-                 env_state=None):
+                 env_state=None, score_fn=None):
     g = cfg.guidance
     strategy = g.strategy
     if strategy in ORACLES and (env is None or env_state is None):
@@ -373,19 +379,22 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         slot = memory.calls % g.visited_capacity
         memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
                                  visited_valid=memory.visited_valid.at[slot].set(True))
-    # Common random numbers: one fixed chain of per-step noises per candidate slot.
-    chain = jax.random.normal(k_chain, (dp.num_diffusion_steps, n, h_steps, 2))
+    # The DDPM sampler's per-step noises, one chain per candidate slot (DDIM uses none).
+    literal_ddpm = dp.sampler == "ddpm"
+    chain = jax.random.normal(k_chain, (dp.num_diffusion_steps, n, h_steps, 2)) if literal_ddpm else None
 
     def propose(flat, chain_noise=None):
         if strategy == "no_dp":
             return actions_to_waypoints(cfg, flat)
-        if chain_noise is None:
+        if chain_noise is None and literal_ddpm:
             chain_noise = chain[:, : flat.shape[0]]
         if strategy == "vanderer_nomad":
             return nomad_noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
         return noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
 
     def evaluate(waypoints, k):
+        if score_fn is not None:  # an external score of the plans in place of imagine + VCM
+            return jnp.asarray(score_fn(waypoints), jnp.float32)
         if strategy == "oracle_novelty":
             ends = end_poses(env_state.info["pose"], waypoints)
             return geometric_novelty(ends[:, :2], memory.visited, memory.visited_valid)
@@ -475,8 +484,11 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
 
     scores, cands, guided, nonfinite = iter_info
     final_flat = cem.sample(state, k_final, 1)
-    # the executed sample uses its own chain noise, drawn from the same common-noise family
-    wp = propose(final_flat, jax.random.normal(k_final_chain, (dp.num_diffusion_steps, 1, h_steps, 2)))
+    # The executed noise goes through the candidates' map: under DDIM that is x_T -> plan, so the
+    # refitted distribution decides the plan. The literal DDPM sampler gives it a fresh chain.
+    final_chain = (jax.random.normal(k_final_chain, (dp.num_diffusion_steps, 1, h_steps, 2))
+                   if literal_ddpm else None)
+    wp = propose(final_flat, final_chain)
     calls = memory.calls + 1
     reset = (calls % g.reset_period) == 0
     state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)
@@ -496,7 +508,8 @@ uint8, the newest frame only (only it is encoded; the older context latents come
 """
 
 
-def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, env=None):
+def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, env=None,
+                     score_fn=None):
     """A jitted step specialised to `cfg`: `step(params, frames, memory, key, env_state=None)`.
 
     `frames` as for `guided_step`: (T+1, S, S, 3) context frames, or (S, S, 3) the newest frame
@@ -505,10 +518,15 @@ def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, e
     `donate=True` lets XLA reuse the memory's buffers in place (the caller must not reuse the
     memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory,
     key and env_state (params shared). `env` is needed by the oracle strategies only.
+
+    `score_fn(waypoints (N, H, 2)) -> (N,)`, if given, scores the candidate plans (higher =
+    better) in place of the world model and the VCM (a synthetic or external objective; it is
+    what tests use to check that a score moves the executed plan).
     """
 
     def guided_step(params, frames, memory, key, env_state=None):
-        return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state)
+        return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state,
+                            score_fn=score_fn)
 
     fn = guided_step
     if batched:

@@ -1,7 +1,8 @@
 """The diffusion policy (ours and the NoMaD baseline) as pure functions over parameter pytrees.
 
 Ours: context latents (F, h, w, c) -> ContextTransformer -> c_t (width) -> ConditionalUnet1D
-denoises N action sequences (N, H, 2) in K DDPM steps (`ddpm.sample`, one `lax.scan`).
+denoises N action sequences (N, H, 2) from their initial noises, with the configured sampler
+(`cfg.sampler`: deterministic DDIM by default, or the literal K-step DDPM chain; one `lax.scan`).
 NoMaD: frames (F, S, S, 3) uint8 -> EfficientNet tokens -> transformer -> mean -> c_t
 (encoding_size) -> the same UNet and DDPM.
 
@@ -188,14 +189,21 @@ def _schedule(cfg):
     return ddpm.make_schedule(cfg.num_diffusion_steps, cfg.beta_schedule)
 
 
+def sampler_steps(cfg) -> int:
+    """Reverse steps the configured sampler takes (DDPM: all K; DDIM: `sampler_steps` or K)."""
+    return cfg.sampler_steps or cfg.num_diffusion_steps
+
+
 def _denoise(unet_params, cfg, c_t, x_T, chain_noise):
     n, horizon, dim = x_T.shape
     if (horizon, dim) != (cfg.horizon, 2) or x_T.ndim != 3:
         raise ValueError(f"x_T must have shape (N, {cfg.horizon}, 2), got {tuple(x_T.shape)}")
     k = cfg.num_diffusion_steps
-    if tuple(chain_noise.shape) != (k, n, cfg.horizon, 2):
-        raise ValueError(f"chain_noise must have shape (K={k}, N={n}, {cfg.horizon}, 2), "
-                         f"got {tuple(chain_noise.shape)}")
+    if cfg.sampler == "ddpm":
+        if chain_noise is None or tuple(chain_noise.shape) != (k, n, cfg.horizon, 2):
+            got = None if chain_noise is None else tuple(chain_noise.shape)
+            raise ValueError(f"the 'ddpm' sampler needs chain_noise of shape (K={k}, N={n}, {cfg.horizon}, 2), "
+                             f"got {got}")
     cd = _cond_dim(cfg)
     if tuple(c_t.shape) != (cd,):
         raise ValueError(f"c_t must have shape ({cd},), got {tuple(c_t.shape)}")
@@ -205,20 +213,27 @@ def _denoise(unet_params, cfg, c_t, x_T, chain_noise):
     def eps_fn(x, t):
         return unet.apply(unet_params, x, jnp.broadcast_to(t, (n,)), cond)
 
+    if cfg.sampler == "ddim":
+        # deterministic: x_T alone decides the actions (x0 clipped to [-1, 1] as in training's
+        # range; the model's own eps drives the direction term, diffusers' default)
+        return ddpm.ddim_sample(_schedule(cfg), eps_fn, x_T.astype(jnp.float32), sampler_steps(cfg),
+                                clip_sample=True)
     return ddpm.sample(_schedule(cfg), eps_fn, x_T.astype(jnp.float32),
                        noises=chain_noise.astype(jnp.float32), clip_sample=True)
 
 
-def denoise_actions(params: PolicyParams, cfg: PolicyConfig, c_t, x_T, chain_noise):
-    """K-step DDPM of N action sequences sharing c_t: x_T (N, H, 2), chain_noise (K, N, H, 2)
-    (common random numbers: row i is the i-th reverse step's noise) -> normalised actions (N, H, 2).
+def denoise_actions(params: PolicyParams, cfg: PolicyConfig, c_t, x_T, chain_noise=None):
+    """N action sequences sharing c_t from initial noises x_T (N, H, 2) -> normalised actions (N, H, 2).
 
-    Deterministic given (x_T, chain_noise); differentiable w.r.t. x_T.
+    `cfg.sampler == "ddim"` (default): deterministic DDIM, `chain_noise` unused (may be None), so
+    the map x_T -> actions is a function of x_T alone. `"ddpm"`: the literal K-step DDPM chain with
+    the per-step noises `chain_noise` (K, N, H, 2) (row i is the i-th reverse step's noise).
+    Deterministic given its inputs; differentiable w.r.t. x_T.
     """
     return _denoise(params.unet, cfg, c_t, x_T, chain_noise)
 
 
-def denoise_actions_nomad(params: NoMaDParams, cfg: NoMaDConfig, c_t, x_T, chain_noise):
+def denoise_actions_nomad(params: NoMaDParams, cfg: NoMaDConfig, c_t, x_T, chain_noise=None):
     """As `denoise_actions`, for the NoMaD baseline (c_t = `encode_context_nomad`)."""
     return _denoise(params.unet, cfg, c_t, x_T, chain_noise)
 
@@ -226,7 +241,7 @@ def denoise_actions_nomad(params: NoMaDParams, cfg: NoMaDConfig, c_t, x_T, chain
 def sample_actions(params: PolicyParams, cfg: PolicyConfig, latents, noise, key):
     """Context latents (F, h, w, c), initial noise (N, H, 2), key -> waypoints (N, H, 2) metres.
 
-    `key` draws the K per-step chain noises. Pure and vmappable (e.g. over environments).
+    `key` draws the K per-step chain noises (used by the "ddpm" sampler only). Pure and vmappable.
     """
     c_t = encode_context(params, cfg, latents)
     chain = ddpm.draw_chain_noise(key, cfg.num_diffusion_steps, noise.shape)
