@@ -22,6 +22,7 @@ LABELS = {
     "vanderer": "VANDERER", "no_frm": "w/o FRM", "no_dp": "w/o DP", "grad": "gradient guidance",
     "vanderer_nomad": "VANDERER on NoMaD's policy (extra)",
     "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
+    "oracle_path": "oracle unvisited path cells (diagnostic)",
 }
 HERE = os.path.dirname(os.path.abspath(__file__))
 

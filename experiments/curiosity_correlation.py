@@ -5,8 +5,10 @@ plan, and its geometric novelty = distance from the candidate's end point (its l
 in the world with the car's true pose when it was proposed) to the nearest position the car had
 visited before that call. Three Spearman correlations per town, pooled over seeds:
 
-  executed        one pair per call: the executed candidate (the issue's measure); calls where
-                  guidance was skipped (variance gate) or the database was empty are left out
+  executed        one pair per call: the executed plan itself, scored by the same world model and
+                  VCM (`score_executed`; under CEM the executed plan is a fresh sample from the
+                  refitted distribution, not one of the candidates); calls where guidance was
+                  skipped (variance gate) or the database was empty are left out
   all candidates  every (call, candidate) pair, pooled
   within a call   the mean over calls of the rho among that call's N candidates (does the cost
                   rank the candidates of one step as geometry does?)
@@ -29,10 +31,12 @@ def spearman(a, b):
     return float(spearmanr(a, b).statistic)
 
 
-def geometric_novelty(trace, start_pose):
+def geometric_novelty(trace, start_pose, plans=None):
+    """Distance of each plan's end point to the nearest position visited before its call:
+    plans (calls, N, H, 2) robot frame (default: the candidates) -> (calls, N)."""
     pos = np.asarray(trace.positions)  # (calls, substeps, 2)
     poses = np.concatenate([np.asarray(start_pose)[None], np.asarray(trace.poses)[:-1]], 0)
-    cands = np.asarray(trace.candidates)  # (calls, N, H, 2) robot frame at the call
+    cands = np.asarray(trace.candidates if plans is None else plans)
     vis, g = [np.asarray(start_pose)[None, :2]], []
     for i in range(len(poses)):
         x, y, yaw = poses[i]
@@ -59,9 +63,10 @@ if __name__ == "__main__":
 
     raw_dir = result_file(args, "curiosity_correlation")
     lines = ["Spearman rho of VCM novelty vs geometric novelty (pairs in brackets)", "",
-             "| town | executed candidate | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
+             "| town | executed plan | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):
-        cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", **({"cost": args.cost} if args.cost else {})},
+        cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", "score_executed": True,
+                                                        **({"cost": args.cost} if args.cost else {})},
                                               env={"town": town})
         if args.random_init:
             params = pretrained.random_params(cfg, jax.random.key(0), cfg.guidance.strategy)
@@ -77,16 +82,18 @@ if __name__ == "__main__":
             g = geometric_novelty(trace, trace.start_pose)  # (calls, N)
             n = np.asarray(trace.novelty)
             chosen, guided = np.asarray(trace.chosen), np.asarray(trace.guided)
+            n_exec = np.asarray(trace.executed_novelty)  # (calls,)
+            g_exec = geometric_novelty(trace, trace.start_pose, np.asarray(trace.waypoints)[:, None])[:, 0]
             os.makedirs(raw_dir, exist_ok=True)
             np.savez(os.path.join(raw_dir, f"{town}_s{seed}.npz"), vcm_novelty=n, geometric_novelty=g,
-                     chosen=chosen, guided=guided)
+                     chosen=chosen, guided=guided, executed_vcm_novelty=n_exec,
+                     executed_geometric_novelty=g_exec)
             ok = np.isfinite(n)
             pooled[0].append(n[ok])
             pooled[1].append(g[ok])
-            rows = np.arange(len(n))
-            ex = guided & np.isfinite(n[rows, chosen])
-            execd[0].append(n[rows, chosen][ex])
-            execd[1].append(g[rows, chosen][ex])
+            ex = guided & np.isfinite(n_exec)
+            execd[0].append(n_exec[ex])
+            execd[1].append(g_exec[ex])
             for i in range(len(n)):
                 if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0:
                     within.append(spearman(n[i][ok[i]], g[i][ok[i]]))

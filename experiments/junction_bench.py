@@ -20,6 +20,7 @@ already there. `--report-only` writes experiments/results/junction_bench_<preset
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -41,6 +42,7 @@ VARIANTS = {
     "vanderer": ("vanderer", {}),
     "oracle_novelty": ("oracle_novelty", {}),
     "oracle_wm": ("oracle_wm", {}),
+    "oracle_path": ("oracle_path", {}),
     "greedy": ("greedy", {}),
     "vanderer_paper": ("vanderer", {"cost": "paper", "descriptor": "patch"}),
     "no_frm": ("no_frm", {}),
@@ -48,7 +50,8 @@ VARIANTS = {
 }
 NAMES = {"random": "NoMaD*", "vanderer": "VANDERER", "vanderer_paper": "VANDERER (paper's cost)",
          "greedy": "greedy (w/o guidance)", "rnd": "DP-RND", "no_frm": "w/o FRM",
-         "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)"}
+         "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
+         "oracle_path": "oracle unvisited path cells (diagnostic)"}
 
 
 def parse_args(argv=None):
@@ -64,11 +67,30 @@ def parse_args(argv=None):
                    help="the decision pose: this far before the approach lane's end (m)")
     p.add_argument("--out-dir", default=os.path.join(HERE, "results", "junction_bench"))
     p.add_argument("--report-only", action="store_true", help="run nothing; write the tables")
+    p.add_argument("--guidance", action="append", default=[], metavar="FIELD=VALUE",
+                   help="GuidanceConfig override for every strategy (repeatable), e.g. cem_iters=2")
+    p.add_argument("--policy", action="append", default=[], metavar="FIELD=VALUE",
+                   help="PolicyConfig override (repeatable), e.g. sampler=ddpm")
+    p.add_argument("--tag", default="", help="suffix of the result files (variants of one protocol)")
     return p.parse_args(argv)
 
 
 # --------------------------------------------------------------------------------------------
 # trials
+
+
+def parse_overrides(items) -> dict:
+    """["cem_iters=2", "min_std=0.3", "cost=paper"] -> {"cem_iters": 2, "min_std": 0.3, "cost": "paper"}."""
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"override {item!r}: want FIELD=VALUE")
+        try:
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = val
+    return out
 
 
 def make_trials(args) -> list[dict]:
@@ -133,6 +155,9 @@ class Runner:
         self.params, self.cfg, self.step = {}, None, None
         self.needs_env = guidance.needs_env(self.cfg0)
         self.reset_at = jax.jit(env.reset_at)
+        from vanderer_jax.env import coverage as cov
+
+        self.mark = jax.jit(cov.update_coverage)
         self.guidance = guidance
 
     def town(self, town):
@@ -159,8 +184,14 @@ class Runner:
                                        spacing=self.args.exit_spacing)
         poses = np.concatenate([exit_poses, st.poses], 0)
         guided = []
+        coverage = None  # the cells the car has been in: the exit road driven, then the approach
         for c, pose in enumerate(poses):
             es = self.reset_at(pose.astype(np.float32), ti)
+            if self.needs_env:  # teleported states start a fresh coverage; give them the trial's
+                prev = poses[c - 1][:2] if c not in (0, len(exit_poses)) else pose[:2]
+                base = es.info["coverage"] if coverage is None else coverage
+                coverage = self.mark(base, prev.astype(np.float32), pose[:2].astype(np.float32))
+                es = es.replace(info={**es.info, "coverage": coverage})
             wp, memory, info = self.step(params, es.obs["rgb"], memory, jax.random.fold_in(key, c),
                                          es if self.needs_env else None)
             guided.append(bool(info.guided))
@@ -196,12 +227,13 @@ def run(args):
     if bad:
         raise SystemExit(f"unknown strategies {bad}; choose from {', '.join(VARIANTS)}")
     town_names = [t for t in args.towns.split(",") if t]
-    base = get_preset(args.preset)
+    base = get_preset(args.preset).replace(guidance=parse_overrides(args.guidance),
+                                           policy=parse_overrides(args.policy))
     env = make_env(tuple(town_names), base.env)
     trials = make_trials(args)
     os.makedirs(args.out_dir, exist_ok=True)
     for label in labels:
-        path = os.path.join(args.out_dir, f"{label}.jsonl")
+        path = os.path.join(args.out_dir, f"{label}{args.tag}.jsonl")
         done = done_ids(path)
         todo = [t for t in trials if t["id"] not in done]
         print(f"{label}: {len(trials) - len(todo)} of {len(trials)} trials done, {len(todo)} to run", flush=True)
@@ -217,6 +249,8 @@ def run(args):
                 row = runner.trial(tr, args.seed)
                 row["seconds"] = time.time() - t0
                 row["strategy"] = label
+                row["guidance"] = dataclasses.asdict(runner.cfg.guidance)
+                row["sampler"] = [runner.cfg.policy.sampler, runner.cfg.policy.sampler_steps]
                 f.write(json.dumps(row) + "\n")
                 f.flush()
                 times.append(row["seconds"])
@@ -278,7 +312,7 @@ def report(args):
     labels = [s for s in args.strategies.split(",") if s]
     summ = {}
     for label in labels:
-        rows = load_rows(os.path.join(args.out_dir, f"{label}.jsonl"))
+        rows = load_rows(os.path.join(args.out_dir, f"{label}{args.tag}.jsonl"))
         if rows:
             summ[label] = summarise(rows, ids)
     towns_ = [t for t in args.towns.split(",") if t]
@@ -304,7 +338,7 @@ def report(args):
               "at least one of the decision call's last candidates ends in a non-visited exit; 'top-scored': "
               "the candidate with the highest score (info.novelty) does. s / trial: median, one CPU core.", ""]
     text = "\n".join(lines)
-    stem = os.path.join(os.path.dirname(args.out_dir), f"junction_bench_{args.preset}")
+    stem = os.path.join(os.path.dirname(args.out_dir), f"junction_bench_{args.preset}{args.tag}")
     with open(stem + ".md", "w") as f:
         f.write(text)
     with open(stem + ".json", "w") as f:

@@ -5,6 +5,7 @@ import logging
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -54,7 +55,7 @@ def test_vmap_over_seeds_equals_single_runs(setup):
         np.testing.assert_allclose(batched[i], single, atol=1e-3)
 
 
-@pytest.mark.parametrize("strategy", ["oracle_wm", "oracle_novelty"])
+@pytest.mark.parametrize("strategy", ["oracle_wm", "oracle_novelty", "oracle_path"])
 def test_oracle_strategies_run(setup, strategy):
     params, env = setup
     cfg = TINY.replace(guidance={"strategy": strategy})
@@ -88,6 +89,10 @@ def test_cli_explore_writes_a_run_and_refuses_to_overwrite(tmp_path, capsys):
     assert m["policy_calls"] == 2
     traj = np.load(os.path.join(out, "trajectory.npz"))
     assert traj["positions"].shape == (1 + 2 * TINY.env.substeps, 2)
+    dec = np.load(os.path.join(out, "decisions.npz"))  # per call: what was proposed, what ran
+    n, h = TINY.guidance.num_candidates, TINY.policy.horizon
+    assert dec["cand_end"].shape == (2, n, 2) and dec["executed"].shape == (2, h, 2)
+    assert dec["scores"].shape == (2, n) and dec["guided"].shape == (2,) and dec["poses"].shape == (2, 3)
     assert os.path.getsize(os.path.join(out, "map.png")) > 1000
     assert cli_main(args) == 2  # the folder holds a run
     assert "overwrite" in capsys.readouterr().err
@@ -107,3 +112,25 @@ def test_cli_explore_missing_weights_names_the_file(tmp_path, capsys):
     assert cli_main(args) == 2
     err = capsys.readouterr().err
     assert "nothing" in err and "vae.msgpack" in err
+
+
+def test_unvisited_cells_crossed_matches_a_dense_numpy_count():
+    """The path oracle's score: distinct not-yet-visited 4 m cells under the path from the car
+    through its waypoints, against a numpy count over a 1 cm sampling of the same polyline."""
+    from vanderer_jax.env import coverage as cov
+
+    rng = np.random.default_rng(0)
+    c = cov.init_coverage(np.zeros(2, np.float32), (25, 25), (25, 25), 4.0)
+    visited = rng.random((25, 25)) < 0.4
+    c = c._replace(visited=jnp.asarray(visited))
+    pose = np.array([50.0, 50.0, 0.7], np.float32)
+    wp = np.cumsum(rng.uniform([1, -3], [7, 3], size=(5, 8, 2)), axis=1).astype(np.float32)
+    got = np.asarray(guidance.unvisited_cells_crossed(c, guidance.path_points(pose, wp)))
+    cs, sn = np.cos(pose[2]), np.sin(pose[2])
+    for i in range(5):
+        pts = np.concatenate([[[0.0, 0.0]], wp[i]])
+        dense = np.concatenate([a + np.linspace(0, 1, 2000)[:, None] * (b - a) for a, b in zip(pts[:-1], pts[1:])])
+        world = np.stack([pose[0] + cs * dense[:, 0] - sn * dense[:, 1], pose[1] + sn * dense[:, 0] + cs * dense[:, 1]], -1)
+        cells = {(int(y // 4), int(x // 4)) for x, y in world if 0 <= x < 100 and 0 <= y < 100}
+        want = sum(1 for (iy, ix) in cells if not visited[iy, ix])
+        assert abs(got[i] - want) <= 1, (i, got[i], want)  # a corner clipped between samples at most

@@ -92,7 +92,7 @@ def test_nonfinite_world_model_falls_back(params):
 
 
 def test_database_ring_buffer_keeps_its_shape_and_compiles_once(params):
-    cfg = TINY.replace(guidance={"db_capacity": 3, "db_stride": 1, "strategy": "greedy"})
+    cfg = TINY.replace(guidance={"db_capacity": 3, "db_stride": 1, "strategy": "greedy", "db_policy": "ring"})
     step = guidance.make_guided_step(cfg)
     memory = guidance.init_memory(params, cfg)
     shape = memory.database.shape
@@ -102,6 +102,27 @@ def test_database_ring_buffer_keeps_its_shape_and_compiles_once(params):
     assert int(memory.valid.sum()) == 3
     assert int(memory.insert_at) == 5 % 3
     assert step._cache_size() == 1
+
+
+def test_thinning_database_spans_the_whole_run(params):
+    """db_policy "thin": a database of 4 entries, stride 1, over 11 calls holds the views of calls
+    0, 4, 8 (thinned twice: stride 1 -> 2 -> 4), oldest first, whatever the run's length."""
+    cfg = TINY.replace(guidance={"db_capacity": 4, "db_stride": 1, "strategy": "greedy"})
+    assert cfg.guidance.db_policy == "thin"
+    step = guidance.make_guided_step(cfg)
+    memory = guidance.init_memory(params, cfg)
+    views = []
+    for i in range(11):
+        frames = _frames(jax.random.key(100 + i))
+        views.append(guidance.encode_frames(params, cfg, frames)[-1])
+        _, memory, _ = step(params, frames, memory, jax.random.key(i))
+    assert step._cache_size() == 1
+    assert int(memory.db_stride) == 4 and int(memory.insert_at) == 3
+    np.testing.assert_array_equal(np.asarray(memory.valid), [True, True, True, False])
+    for slot, call in enumerate((0, 4, 8)):
+        np.testing.assert_allclose(np.asarray(memory.database[slot]), np.asarray(views[call]), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="even"):
+        TINY.replace(guidance={"db_capacity": 3})
 
 
 def test_db_stride_subsamples(params):

@@ -32,6 +32,11 @@ def test_finished_runs_are_skipped_and_stale_ones_rerun(tmp_path, monkeypatch):
     kw = dict(random_init=True, progress=False)
     first = sweep.run_sweep([spec], CFG, out, 2, **kw)
     assert len(calls) == 1 and os.path.exists(path) and first[0]["weights"] == "random-init"
+    import numpy as np  # the decisions beside the JSON: per call, candidates' ends, scores, executed plan
+
+    dec = np.load(sweep.decisions_path(out, spec))
+    assert dec["cand_end"].shape == (2, CFG.guidance.num_candidates, 2) and dec["cand_end"].dtype == np.float16
+    assert dec["executed"].shape == (2, CFG.policy.horizon, 2) and dec["guided"].shape == (2,)
 
     again = sweep.run_sweep([spec], CFG, out, 2, **kw)
     assert len(calls) == 1, "a finished, current run must be skipped"

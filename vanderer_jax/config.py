@@ -25,6 +25,7 @@ STRATEGIES = (
     "vanderer_nomad",  # extra: VANDERER's CEM + VCM over the NoMaD policy's initial noise
     "oracle_wm",  # diagnostic: candidates' futures rendered by the simulator, not predicted
     "oracle_novelty",  # diagnostic: candidates scored by true geometric novelty
+    "oracle_path",  # diagnostic upper bound: greedy on the not-yet-visited 4 m cells each path crosses
 )
 
 # How the diffusion policies turn an initial noise x_T into actions (PolicyConfig / NoMaDConfig
@@ -259,8 +260,12 @@ class GuidanceConfig:
     reset_period: int = 10  # P: reset the noise distribution to N(0, I) every P calls
     min_std: float = 0.1  # CEM std floor
     variance_threshold: float = 0.5  # metres: skip guidance if candidates' final waypoints spread less
-    db_capacity: int = 256  # ring buffer entries
-    db_stride: int = 2  # insert the current latent every db_stride calls
+    db_capacity: int = 256  # database entries
+    db_stride: int = 2  # insert the current latent every db_stride calls (at the start of a run)
+    # "thin": when the database is full, keep every other entry and double the stride, so that it
+    # always spans the whole run (the paper compares against all past states, subsampled) with
+    # between capacity / 2 and capacity entries; "ring": a ring buffer that forgets the oldest
+    db_policy: str = "thin"
     # VCM cost and patch descriptor: the pair that best tells visited from unvisited places on
     # world-model predictions (experiments/curiosity_cost_study.py, README); "paper" + "patch"
     # is the literal cost
@@ -269,6 +274,9 @@ class GuidanceConfig:
     descriptor: str = "neighbourhood"  # what a patch is matched by (DESCRIPTORS); "aligned_l2" ignores it
     match_stride: int = 1  # seed grid stride of the reciprocal matching
     rollout_stride: int = 1  # waypoints per world-model step (1 = per-waypoint, H = one jump)
+    # which imagined views a candidate is scored by: "final" the last predicted latent (the
+    # paper's), "all" the mean novelty of every latent of the rollout (H / rollout_stride views)
+    score_views: str = "final"
     rnd_steps: int = 4  # optax steps per call of the online RND predictor
     rnd_lr: float = 1e-3
     grad_steps: int = 4  # gradient-guidance ascent steps
@@ -276,6 +284,9 @@ class GuidanceConfig:
     soft_temperature: float = 0.05  # soft-min/soft-top-k temperature for gradient guidance
     nomad_samples: int = 8
     visited_capacity: int = 1024  # oracle_novelty: ring buffer of visited positions (one per call)
+    # diagnostic: the CEM strategies also score the executed plan (one more world-model rollout)
+    # into StepInfo.executed_novelty, for studies of the executed decisions
+    score_executed: bool = False
 
     def __post_init__(self):
         _check(self.strategy in STRATEGIES,
@@ -289,6 +300,12 @@ class GuidanceConfig:
                f"GuidanceConfig.top_r={self.top_r} cannot exceed num_candidates={self.num_candidates}")
         _check(0 < self.top_k_fraction <= 1, "GuidanceConfig.top_k_fraction must be in (0, 1]")
         _check(self.variance_threshold >= 0, "GuidanceConfig.variance_threshold must be >= 0")
+        _check(self.score_views in ("final", "all"),
+               f"GuidanceConfig.score_views must be 'final' or 'all', got {self.score_views!r}")
+        _check(self.db_policy in ("thin", "ring"),
+               f"GuidanceConfig.db_policy must be 'thin' or 'ring', got {self.db_policy!r}")
+        _check(self.db_policy == "ring" or (self.db_capacity >= 2 and self.db_capacity % 2 == 0),
+               f"GuidanceConfig.db_capacity={self.db_capacity} must be even (>= 2) for db_policy='thin'")
 
     def top_k(self, num_patches: int) -> int:
         return max(1, round(self.top_k_fraction * num_patches))
@@ -366,10 +383,11 @@ def _cpu() -> Preset:
                           down_dims=(32, 64, 128), time_embed_dim=128),
         # small enough to train in ~25 min on the CPU; the shipped one was trained on an H100
         world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3, unroll=True),
-        # top_r = 2 of N = 16 keeps the paper's elite fraction (4 of 32): with 4 of 16 one CEM
-        # iteration moved the executed plan to a rewarded side in 84 % of keys, with 2 in 94 %
-        # (tests/test_steering.py's junction state)
-        guidance=GuidanceConfig(num_candidates=16, top_r=2, cem_iters=1, rollout_stride=4,
+        # The paper's L = 2 CEM iterations: at tests/test_steering.py's junction state one
+        # iteration moved the executed plan to the rewarded side for 84 % of keys, two for 100 %;
+        # on the junction benchmark (experiments/junction_bench.py) the geometric oracle took an
+        # unseen exit 0.73 of the time with one, 0.86 with two, VANDERER 0.60 -> 0.67 (paired)
+        guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=2, rollout_stride=4,
                                 db_capacity=128),
     )
 

@@ -41,6 +41,7 @@ class EpisodeTrace(NamedTuple):
     in_collision: jax.Array  # (calls,)
     area_m2: jax.Array  # (calls,) explored area after each call
     path_length_m: jax.Array  # (calls,)
+    executed_novelty: jax.Array  # (calls,) the executed plan's score (nan unless scored)
     start_pose: jax.Array  # (3,) pose at reset
 
 
@@ -66,7 +67,7 @@ def _pose(state):
 def _record(state, wp, info):
     return (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty, info.chosen,
             info.guided, info.nonfinite, state.info["in_collision"], state.metrics["area_m2"],
-            state.metrics["path_length_m"])
+            state.metrics["path_length_m"], info.executed_novelty)
 
 
 def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,

@@ -117,6 +117,11 @@ def run(args) -> int:
     np.savez_compressed(os.path.join(args.out, "trajectory.npz"), positions=positions,
                         poses=np.asarray(trace.poses), waypoints=np.asarray(trace.waypoints),
                         guided=np.asarray(trace.guided), in_collision=np.asarray(trace.in_collision))
+    from vanderer_jax.atomic import atomic_write_bytes
+    from vanderer_jax.sweep import decisions_npz
+
+    one = jax.tree.map(lambda x: np.asarray(x)[None], trace)  # decisions_npz reads run i of a batch
+    atomic_write_bytes(os.path.join(args.out, "decisions.npz"), decisions_npz(one, 0))
     town = towns.get_town(args.town)
     img = maps.draw_map(town, path=positions, start=positions[0], end=positions[-1])
     maps.save_png(img, os.path.join(args.out, "map.png"))
@@ -125,7 +130,7 @@ def run(args) -> int:
     atomic_write_json(os.path.join(args.out, "metrics.json"), metrics, indent=2, sort_keys=False)
     print(json.dumps({k: metrics[k] for k in ("area_m2", "path_length_m", "apl_m", "pf_percent",
                                                "policy_calls", "policy_call_s_median")}, indent=2))
-    print(f"wrote {args.out}/metrics.json, trajectory.npz, map.png" + (", video.mp4" if args.video else ""))
+    print(f"wrote {args.out}/metrics.json, trajectory.npz, decisions.npz, map.png" + (", video.mp4" if args.video else ""))
     return 0
 
 

@@ -30,6 +30,9 @@ The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share thi
              the simulator at the candidate's planned end pose, then VAE-encoded
   oracle_novelty  DIAGNOSTIC (privileged): as vanderer, but candidates are scored by geometric
              novelty: distance of their true end point to the nearest visited position
+  oracle_path  DIAGNOSTIC upper bound (privileged): as greedy, but the executed candidate is the
+             one whose whole path crosses the most not-yet-visited coverage cells (the metric's own
+             4 m grid), so it maximises the area metric one plan ahead
 
 The oracles need the environment (static) and its state: `guided_step(..., env=env,
 env_state=state)`. They read the evaluation-only pose, so they are upper bounds, never methods.
@@ -62,7 +65,7 @@ from vanderer_jax.config import Preset
 from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
 
-ORACLES = ("oracle_wm", "oracle_novelty")
+ORACLES = ("oracle_wm", "oracle_novelty", "oracle_path")
 
 
 class GuidanceParams(NamedTuple):
@@ -79,9 +82,9 @@ class GuidanceParams(NamedTuple):
 class Memory(NamedTuple):
     """Everything a guided step carries to the next one. Fixed shapes."""
 
-    database: jax.Array  # (M, h, w, c) past latents, ring buffer
+    database: jax.Array  # (M, h, w, c) past latents (db_policy "thin": oldest first; "ring": ring buffer)
     valid: jax.Array  # (M,) bool
-    insert_at: jax.Array  # () int32, next ring slot
+    insert_at: jax.Array  # () int32, next slot
     cem: cem.CEMState  # noise (or action) distribution, (2H,)
     calls: jax.Array  # () int32, policy calls so far
     rnd_predictor: Any  # DP-RND predictor params (None otherwise)
@@ -93,6 +96,7 @@ class Memory(NamedTuple):
     # vanderer_nomad: the pair (raw frames, latents).
     context: Any = None
     has_context: Any = None  # () bool: `context` holds real frames (False until the first call)
+    db_stride: Any = None  # () int32: calls between database inserts now (doubles at each thinning)
 
 
 class StepInfo(NamedTuple):
@@ -157,6 +161,7 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         insert_at=jnp.zeros((), jnp.int32),
         cem=cem.init(2 * _denoiser_config(cfg).horizon),
         calls=jnp.zeros((), jnp.int32),
+        db_stride=jnp.asarray(g.db_stride, jnp.int32),
         rnd_predictor=pred,
         rnd_opt=opt,
     )
@@ -238,6 +243,16 @@ def actions_to_waypoints(cfg: Preset, actions_flat):
     return policy.deltas_to_waypoints(policy.unnormalize_deltas(a, cfg.policy), cfg.policy)
 
 
+def imagine_latents(params, cfg: Preset, latents, waypoints, key):
+    """World-model rollout of every candidate: (N, H / rollout_stride, h, w, c) predicted latents."""
+    keys = jax.random.split(key, waypoints.shape[0])
+    roll = functools.partial(
+        world_model.rollout, params.world_model, cfg.world_model, latents,
+        rollout_stride=cfg.guidance.rollout_stride,
+    )
+    return jax.vmap(lambda w, k: roll(w, k))(waypoints, keys)
+
+
 def imagine_final_latents(params, cfg: Preset, latents, waypoints, key):
     """World-model rollout of every candidate; returns each one's final predicted latent."""
     keys = jax.random.split(key, waypoints.shape[0])
@@ -302,6 +317,36 @@ def end_poses(pose, waypoints):
     return jnp.stack([wx, wy, yaw + jnp.arctan2(seg[:, 1], seg[:, 0])], axis=-1)
 
 
+def path_points(pose, waypoints, per_segment: int = 16):
+    """World-frame points along each candidate's path from the car through its waypoints:
+    (N, H, 2) robot frame -> (N, H * per_segment + 1, 2). 16 points per segment sample a ~5 m
+    step every 0.3 m and the longest step the action box allows (~32 m) every 2 m, finer than a
+    4 m coverage cell."""
+    h = waypoints.shape[1]
+    per = int(per_segment)
+    pts = jnp.concatenate([jnp.zeros_like(waypoints[:, :1]), waypoints], axis=1)  # start at the car
+    t = jnp.arange(per, dtype=jnp.float32) / per
+    dense = pts[:, :-1, None, :] + t[None, None, :, None] * (pts[:, 1:, None, :] - pts[:, :-1, None, :])
+    dense = jnp.concatenate([dense.reshape(waypoints.shape[0], h * per, 2), waypoints[:, -1:]], axis=1)
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    wx = pose[0] + c * dense[..., 0] - s * dense[..., 1]
+    wy = pose[1] + s * dense[..., 0] + c * dense[..., 1]
+    return jnp.stack([wx, wy], axis=-1)
+
+
+def unvisited_cells_crossed(coverage, points):
+    """Distinct not-yet-visited coverage cells under each (N, P, 2) path: (N,) float32."""
+    from vanderer_jax.env.coverage import cell_of
+
+    iy, ix, inside = cell_of(coverage, points)
+    gh, gw = coverage.visited.shape
+    iyc, ixc = jnp.clip(iy, 0, gh - 1), jnp.clip(ix, 0, gw - 1)
+    new = inside & ~coverage.visited[iyc, ixc]
+    ids = jnp.sort(jnp.where(new, iyc * gw + ixc, -1), axis=1)
+    first = jnp.concatenate([jnp.ones_like(ids[:, :1], bool), ids[:, 1:] != ids[:, :-1]], axis=1)
+    return jnp.sum(first & (ids >= 0), axis=1).astype(jnp.float32)
+
+
 def geometric_novelty(points, visited, valid):
     """Distance of each (N, 2) point to the nearest valid visited position; +inf if none."""
     d2 = jnp.sum((points[:, None, :] - visited[None, :, :]) ** 2, axis=-1)
@@ -314,12 +359,26 @@ def geometric_novelty(points, visited, valid):
 
 
 def _insert(memory: Memory, cfg: Preset, latent) -> Memory:
-    do = (memory.calls % cfg.guidance.db_stride) == 0
+    g = cfg.guidance
+    stride = memory.db_stride if memory.db_stride is not None else jnp.asarray(g.db_stride, jnp.int32)
+    do = (memory.calls % stride) == 0
     i = memory.insert_at
     db = jnp.where(do, memory.database.at[i].set(latent), memory.database)
     valid = jnp.where(do, memory.valid.at[i].set(True), memory.valid)
-    nxt = jnp.where(do, (i + 1) % cfg.guidance.db_capacity, i)
-    return memory._replace(database=db, valid=valid, insert_at=nxt.astype(jnp.int32))
+    if g.db_policy == "ring":
+        nxt = jnp.where(do, (i + 1) % g.db_capacity, i)
+        return memory._replace(database=db, valid=valid, insert_at=nxt.astype(jnp.int32))
+    # "thin": entries in insertion order, one every `stride` calls from call 0. When full, keep
+    # the even ones (calls 0, 2 stride, 4 stride, ...) in the first half and double the stride:
+    # the next insert falls on the doubled grid, so the spacing stays uniform over the whole run.
+    nxt = i + do.astype(jnp.int32)
+    full = nxt >= g.db_capacity
+    half = g.db_capacity // 2
+    thin_db = jnp.concatenate([db[0::2], jnp.zeros_like(db[:half])], axis=0)
+    thin_valid = jnp.concatenate([valid[0::2], jnp.zeros_like(valid[:half])], axis=0)
+    return memory._replace(database=jnp.where(full, thin_db, db), valid=jnp.where(full, thin_valid, valid),
+                           insert_at=jnp.where(full, half, nxt).astype(jnp.int32),
+                           db_stride=jnp.where(full, 2 * stride, stride).astype(jnp.int32))
 
 
 def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
@@ -395,6 +454,9 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     def evaluate(waypoints, k):
         if score_fn is not None:  # an external score of the plans in place of imagine + VCM
             return jnp.asarray(score_fn(waypoints), jnp.float32)
+        if strategy == "oracle_path":
+            return unvisited_cells_crossed(env_state.info["coverage"],
+                                           path_points(env_state.info["pose"], waypoints))
         if strategy == "oracle_novelty":
             ends = end_poses(env_state.info["pose"], waypoints)
             return geometric_novelty(ends[:, :2], memory.visited, memory.visited_valid)
@@ -403,6 +465,12 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
             town = env_state.info["town"]
             rgb = jax.vmap(lambda p: env.render_pose(town, p))(ends)
             finals = encode_frames(params, cfg, rgb)
+        elif g.score_views == "all" and strategy != "rnd":
+            views = imagine_latents(params, cfg, latents, waypoints, k)  # (N, V, h, w, c)
+            n_, v_ = views.shape[:2]
+            nov = score_novelty(cfg, views.reshape(n_ * v_, *views.shape[2:]), memory).reshape(n_, v_)
+            ok = jnp.all(jnp.isfinite(views.reshape(n_, -1)), axis=1)
+            return jnp.where(ok, jnp.mean(nov, axis=1), jnp.nan)
         else:
             finals = imagine_final_latents(params, cfg, latents, waypoints, k)
         if strategy == "rnd":
@@ -422,7 +490,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
                         spread=jnp.zeros(()))
         return wp[0], memory._replace(calls=memory.calls + 1), info
 
-    if strategy in ("greedy", "rnd"):
+    if strategy in ("greedy", "rnd", "oracle_path"):
         flat = cem.sample(base, k_iter, n)
         cands = propose(flat)
         scores = evaluate(cands, k_wm)
@@ -489,11 +557,14 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     final_chain = (jax.random.normal(k_final_chain, (dp.num_diffusion_steps, 1, h_steps, 2))
                    if literal_ddpm else None)
     wp = propose(final_flat, final_chain)
+    executed_novelty = jnp.array(jnp.nan)
+    if g.score_executed and strategy != "grad":
+        executed_novelty = evaluate(wp, jax.random.fold_in(k_wm, 1))[0]
     calls = memory.calls + 1
     reset = (calls % g.reset_period) == 0
     state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)
     info = StepInfo(novelty=scores, candidates=cands, chosen=jnp.array(-1, jnp.int32),
-                    executed_novelty=jnp.array(jnp.nan), guided=guided, nonfinite=nonfinite,
+                    executed_novelty=executed_novelty, guided=guided, nonfinite=nonfinite,
                     spread=candidate_spread(cands))
     return wp[0], memory._replace(cem=state, calls=calls), info
 

@@ -33,6 +33,7 @@ NEEDS = {
     "vanderer_nomad": ("nomad", "world_model"),
     "oracle_wm": ("policy",),
     "oracle_novelty": ("policy",),
+    "oracle_path": ("policy",),
 }
 
 

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vanderer_jax import distributed, explore, pretrained
-from vanderer_jax.atomic import atomic_write_json
+from vanderer_jax.atomic import atomic_write_bytes, atomic_write_json
 from vanderer_jax.config import Preset, cost_spec, parse_cost_spec
 
 
@@ -56,6 +56,35 @@ class RunSpec(NamedTuple):
 
 def result_path(out_dir: str, spec: RunSpec) -> str:
     return os.path.join(out_dir, f"{spec.run_id}.json")
+
+
+def decisions_path(out_dir: str, spec: RunSpec) -> str:
+    """The per-call decision record beside a run's JSON (`decisions_npz`)."""
+    return os.path.join(out_dir, f"{spec.run_id}.decisions.npz")
+
+
+def decisions_npz(trace, i: int) -> bytes:
+    """Run i's decisions, per policy call, as a compressed npz (float16 where metres suffice):
+    `cand_end` (calls, N, 2) the candidates' final waypoints and `executed` (calls, H, 2) the
+    executed plan (robot frame of the call, metres), `scores` (calls, N) their scores (novelty;
+    -inf where unscored), `chosen` (calls,) the executed candidate's index (-1: a fresh sample
+    from the refitted distribution), `guided` (calls,) whether guidance changed the distribution,
+    `executed_score` (calls,) the executed plan's own score (nan unless
+    `GuidanceConfig.score_executed`), `poses` (calls, 3) float32 the car's pose after the call.""" 
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        cand_end=np.asarray(trace.candidates[i][:, :, -1], np.float16),
+        executed=np.asarray(trace.waypoints[i], np.float16),
+        scores=np.asarray(trace.novelty[i], np.float16),
+        chosen=np.asarray(trace.chosen[i], np.int16),
+        guided=np.asarray(trace.guided[i], bool),
+        executed_score=np.asarray(trace.executed_novelty[i], np.float16),
+        poses=np.asarray(trace.poses[i], np.float32),
+    )
+    return buf.getvalue()
 
 
 def seed_keys(seed: int):
@@ -168,7 +197,7 @@ def _as_json(x):
 # Guidance fields that only the visual-curiosity score reads: a run of a strategy that scores no
 # visual novelty does not go stale when they change (e.g. a new default cost).
 VCM_FIELDS = ("cost", "top_k_fraction", "match_stride", "descriptor")
-_NO_VCM = ("nomad", "random", "oracle_novelty", "rnd")
+_NO_VCM = ("nomad", "random", "oracle_novelty", "oracle_path", "rnd")
 # guidance fields that only one strategy reads (guidance.py): a change in them leaves the other
 # strategies' runs as they were (e.g. grad_vs_cem's matched grad_steps must not rerun VANDERER)
 STRATEGY_ONLY_FIELDS = {
@@ -352,10 +381,13 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                     "positions": np.round(trace.positions[i].reshape(-1, 2), 2).tolist(),
                     "start_pose": trace.start_pose[i].tolist(),
                     "guided": trace.guided[i].astype(int).tolist(),
-                    "executed_novelty": None,
+                    "executed_novelty": [None if not np.isfinite(v) else round(float(v), 4)
+                                         for v in np.asarray(trace.executed_novelty[i])],
                 }
             done[spec.run_id] = res
             if writer:  # one process writes in a multi-process job
+                if keep_trace:  # first, so that a result file never lacks its decisions
+                    atomic_write_bytes(decisions_path(out_dir, spec), decisions_npz(trace, i))
                 # compact: a run's trace is ~6k numbers; one per line tripled the files' size
                 atomic_write_json(result_path(out_dir, spec), res, indent=None, sort_keys=False)
             bar.update(1)
