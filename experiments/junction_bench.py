@@ -173,6 +173,13 @@ class Runner:
         return self.params[town]
 
     def trial(self, tr, seed):
+        st = tr["state"]
+        wp, info, guided, _ = self.drive(tr, seed)
+        return self.record(tr, st, wp, info, guided)
+
+    def drive(self, tr, seed):
+        """The trial's calls: the visited exit road, then the approach. Returns the decision
+        call's (waypoints, info), which calls were guided, and the memory after the decision."""
         import jax
 
         st = tr["state"]
@@ -196,6 +203,9 @@ class Runner:
                                          es if self.needs_env else None)
             guided.append(bool(info.guided))
         wp, info = jax.device_get((wp, info))
+        return wp, info, guided, memory
+
+    def record(self, tr, st, wp, info, guided) -> dict:
         end = J.robot_to_world(st.pose, np.asarray(wp)[-1])
         executed = J.classify_exit(st, end)
         cand_ends = J.robot_to_world(st.pose, np.asarray(info.candidates)[:, -1])
