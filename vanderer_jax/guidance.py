@@ -255,13 +255,7 @@ def imagine_latents(params, cfg: Preset, latents, waypoints, key):
 
 def imagine_final_latents(params, cfg: Preset, latents, waypoints, key):
     """World-model rollout of every candidate; returns each one's final predicted latent."""
-    keys = jax.random.split(key, waypoints.shape[0])
-    roll = functools.partial(
-        world_model.rollout, params.world_model, cfg.world_model, latents,
-        rollout_stride=cfg.guidance.rollout_stride,
-    )
-    futures = jax.vmap(lambda w, k: roll(w, k))(waypoints, keys)  # (N, steps, h, w, c)
-    return futures[:, -1]
+    return imagine_latents(params, cfg, latents, waypoints, key)[:, -1]
 
 
 def score_novelty(cfg: Preset, final_latents, memory: Memory, cost: str | None = None):
