@@ -29,7 +29,10 @@ SCRIPT = textwrap.dedent("""
     n_dev, out_dir, calls = int(sys.argv[1]), sys.argv[2], int(sys.argv[3])
     seeds = [int(s) for s in sys.argv[4].split(",")]
     assert jax.device_count() == 4, jax.devices()
-    cfg = get_preset("tiny")
+    # the literal DDPM sampler: over random nets DDIM's first step (the net's error x 204 before
+    # clipping) turns the sharded program's float re-association into other plans; this test is
+    # about sharding, not the sampler
+    cfg = get_preset("tiny").replace(policy={"sampler": "ddpm"})
     specs = [sweep.RunSpec("random", "town01", s) for s in seeds]
     res = sweep.run_sweep(specs, cfg, out_dir, calls, random_init=True, progress=False,
                           devices=n_dev)
