@@ -1,6 +1,6 @@
 """A/B: unmatched_far on 3x3-neighbourhood descriptors, as shipped (one GEMM over the 9c = 36
-channels per candidate x entry tile) against two forms with fewer FLOPs that were tried and not
-adopted (benchmarks/NOTES.md, session 8):
+channels per candidate x entry tile) against two forms with fewer FLOPs, which are slower
+(2.49x and 1.77x the shipped time on the 2-core AMD EPYC VM; docs/performance.md):
 
   shift9   one c = 4 GEMM between the edge-padded maps, G[y, x, u, v] = <b(y, x), a(u, v)>
            (0.84 MFLOP per pair instead of 4.85), then the neighbourhood product as the sum of

@@ -4,7 +4,7 @@
 # Every process writes its JSON to $OUT (tagged); a process that would outrun the call's budget
 # is skipped, and one that crashes (an XLA flag this jaxlib lacks) does not stop the rest. Each
 # JSON is rewritten after every row (a process cut short keeps its rows), and the random nets are
-# made once (flax's op-by-op init, on the host CPU since session 10: it took ~1 min on the GPU)
+# made once (flax's op-by-op init, on the host CPU: on the GPU it takes ~1 min)
 # and read from build/ by later processes.
 #
 #   device run:  command: bash scripts/device_latency.sh     (no wheels needed: random nets, no env)

@@ -30,7 +30,8 @@ def cpu_steal_s(stat_path: str = "/proc/stat") -> float | None:
     """CPU time the hypervisor has taken from this VM since boot, summed over cores (the `steal`
     field of /proc/stat), in seconds; None where the kernel does not report it. Benchmarks print
     the steal during a run: a shared VM's host can take tens of seconds of CPU from a
-    one-minute benchmark, which slows every part alike (benchmarks/NOTES.md, session 6)."""
+    one-minute benchmark, which slows every part alike: one two-minute guided-step benchmark on
+    the 2-core Intel Xeon VM lost 41 s to steal and its median doubled (docs/performance.md)."""
     try:
         with open(stat_path) as f:
             fields = f.readline().split()

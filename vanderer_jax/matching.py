@@ -37,9 +37,9 @@ POSITION_WEIGHT = 2.0  # "position" descriptor: (row, col) / (h, w) * this, besi
 # entries of 784 patches (the paper's sizes: 20 GB of distances) fit on a GPU, and on CPU the
 # chunk stays in cache.
 PAIR_BATCH_BYTES = 1 << 30
-# 2 MiB = 8 pairs at the cpu preset: in the whole guided step on a 2-core EPYC (Zen 3), 8 pairs
-# were 6.9 % faster than 1 MiB's 4 and 16 no better (benchmarks/NOTES.md, session 9); the novelty
-# is bit-identical at every tile size
+# 2 MiB = 8 pairs at the cpu preset: in the whole guided step on the 2-core AMD EPYC VM (Zen 3),
+# 8 pairs take 0.931x the time of 1 MiB's 4, and 16 are no better (docs/performance.md); the
+# novelty is bit-identical at every tile size
 CPU_PAIR_BATCH_BYTES = 2 << 20
 
 
@@ -583,7 +583,9 @@ def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
 
 # Backends on which "paper" and "match_fraction" take the GEMM path of `novelty` (`_tile`);
 # elsewhere they keep the per-pair direct-difference kernel (`_novelty_reference`), which measured
-# ~15 % faster for them on the 2-core CPU (benchmarks/NOTES.md). Not yet measured on a GPU.
+# faster for them on the idle 2-core Intel Xeon VM (match_fraction 88.0 vs 100.1 ms, paper 106.3
+# vs 117.1 ms at the cpu preset's shape; docs/performance.md). On the H100
+# the GEMM path is faster only for match_fraction (5.9 vs 7.5 ms), which the default cost is not.
 GEMM_MATCHING_BACKENDS: tuple[str, ...] = ()
 
 
@@ -625,7 +627,7 @@ def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride
         if cost == "unmatched_far":
             # the tiles give NN distances only; the top-k means of all N x M pairs are then one
             # batched bisection, not one small 31-round loop per tile (512 tiles at the cpu
-            # preset's sizes; 3 % faster on the 2-core CPU, benchmarks/NOTES.md session 7)
+            # preset's sizes; 0.972x the time on the 2-core Intel Xeon VM, docs/performance.md)
             d, ok = lax.map(lambda t: _tile_nn_dists(qp[t // n_ch], qc[t // n_ch], pdb, t % n_ch * E, E), tile_ids)
             costs = jnp.where(untile(ok), _top_k_means(untile(d), top_k), jnp.nan).astype(q.dtype)
         else:

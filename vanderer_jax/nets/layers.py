@@ -107,10 +107,12 @@ def attend_parts(q, kvs, heads: int, mask=None):
     single key/value set.
 
     Laid out for the CPU, where the (Lq, Lk) logits' memory passes, not the FLOPs, are what
-    attention costs (benchmarks/NOTES.md, session 7): q, k, v go heads-major (..., h, L, d) before
+    attention costs: q, k, v go heads-major (..., h, L, d) before
     both matmuls, so each is a plain batched GEMM and XLA transposes no logits; 1/sqrt(d) scales
     q, not the logits; the softmax is normalised after the value matmul (sum_k e_qk v_k /
-    sum_k e_qk, as flash attention does), on (Lq, d) instead of (Lq, Lk).
+    sum_k e_qk, as flash attention does), on (Lq, d) instead of (Lq, Lk). On the 2-core Intel
+    Xeon VM this layout runs the cpu preset's world-model rollout in 0.705x the time of the
+    textbook one (softmax over the logits, then the value matmul; docs/performance.md).
     """
     *lead, lq, width = q.shape
     hd = width // heads

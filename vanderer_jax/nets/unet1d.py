@@ -9,8 +9,9 @@ two blocks, ConvTranspose1d(4, 2, 1); final Conv1dBlock + 1x1 conv.
 
 Every convolution is `Conv1D`: the same parameters as flax's `nn.Conv` / `nn.ConvTranspose`
 (so weights are interchangeable), computed as one GEMM over the k shifted copies of the input
-(im2col). The sequences are 8-16 long and the channels 32-256: XLA's CPU convolution ran the
-cpu preset's DP sampling in 138 ms, the GEMM form in 54 ms (benchmarks/NOTES.md, session 7).
+(im2col). The sequences are 8-16 long and the channels 32-256, where XLA's CPU convolution is
+slow: on the 2-core Intel Xeon VM the cpu preset's DP sampling takes 54 ms in the GEMM form
+against 138 ms with `lax.conv` (docs/performance.md).
 """
 
 from __future__ import annotations
