@@ -136,3 +136,33 @@ def test_unvisited_cells_crossed_matches_a_dense_numpy_count():
         cells = {(int(y // 4), int(x // 4)) for x, y in world if 0 <= x < 100 and 0 <= y < 100}
         want = sum(1 for (iy, ix) in cells if not visited[iy, ix])
         assert abs(got[i] - want) <= 1, (i, got[i], want)  # a corner clipped between samples at most
+
+
+def test_explorer_loop_compiles_once_whatever_key_the_caller_passes(setup):
+    """The README's library loop: reset, then 5 steps with keys made in different ways (a fresh
+    `jax.random.key`, a split, numpy key data): one compiled step program, and the trajectory equals
+    the scan driver's for the same keys."""
+    params, env = setup
+    explorer = explore.Explorer(params, TINY, env)
+    state = explorer.reset(jax.random.key(3))
+    keys = list(jax.random.split(jax.random.key(4), 3)) + [jax.random.key(9), np.asarray(jax.random.key_data(jax.random.key(8)))]
+    poses = []
+    for k in keys:
+        state, info = explorer.step(state, k)
+        poses.append(np.asarray(state.env_state.info["pose"]))
+        assert info.waypoints.shape == (TINY.policy.horizon, 2)
+    assert explorer.compiles() == 1
+    m = explorer.metrics(state)
+    assert m["policy_calls"] == 5 and m["path_length_m"] > 0 and isinstance(m["collisions"], int)
+    # the same keys through the separately jitted guided step and env step give the same run
+    # (to float re-association, which DDIM over a random eps-net amplifies to cm)
+    step_policy, step_env = guidance.make_guided_step(TINY), jax.jit(env.step)
+    ref_state = jax.jit(env.reset)(jax.random.key(3))
+    memory = guidance.init_memory(params, TINY)
+    for k, pose in zip(keys, poses):
+        k = k if not isinstance(k, np.ndarray) else jax.random.wrap_key_data(jnp.asarray(k))
+        wp, memory, _ = step_policy(params, ref_state.obs["rgb"], memory, k)
+        ref_state = step_env(ref_state, wp)
+        np.testing.assert_allclose(np.asarray(ref_state.info["pose"]), pose, atol=0.1)
+    with pytest.raises(ValueError, match="key must be"):
+        explorer.step(state, np.zeros(3, np.float32))

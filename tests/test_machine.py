@@ -62,12 +62,12 @@ def test_matching_ab_pair_batches_agree(tmp_path):
 
 
 def test_preset_ab_times_variants_and_parses_overrides(tmp_path):
-    """benchmarks/preset_ab.py: variants are presets with SECTION.FIELD=VALUE overrides, the first
+    """benchmarks/ab.py: variants are presets with SECTION.FIELD=VALUE overrides, the first
     is the reference (paired ratio 1), and a malformed override is refused with its text."""
     import json
 
     sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
-    import preset_ab
+    import ab as preset_ab
 
     cfg = preset_ab.parse_variant("tiny:guidance.db_capacity=4,world_model.sample_steps=1")
     assert cfg.name == "tiny" and cfg.guidance.db_capacity == 4 and cfg.world_model.sample_steps == 1

@@ -400,7 +400,7 @@ def _cpu_fast() -> Preset:
     # (2 net calls per candidate instead of 2 x 3), and a database of 64 entries, one every 4
     # calls (the same 256-call span as the cpu preset's 128 every 2, half the matching).
     # With one CEM iteration on the 2-core AMD EPYC VM: 213 ms median (cpu preset: 414 ms;
-    # benchmarks/preset_ab.py: paired 0.52x). Table I with the literal DDPM sampler (100 calls,
+    # benchmarks/ab.py: paired 0.52x). Table I with the literal DDPM sampler (100 calls,
     # 5 towns x 3 start poses): VANDERER 1608 m^2 average area, NoMaD* 1606 (paired +1 +- 66 m^2;
     # the cpu preset: 1674, +66 +- 41 over this): with one blurry jump, guidance gained nothing.
     base = _cpu()

@@ -6,6 +6,8 @@ Two drivers over the same pure pieces:
   guided step, with a progress bar; records everything a run report needs.
 - `run_episode(...)`: the whole run as ONE jittable function (`lax.scan` over calls), for batched
   sweeps: `jax.jit(jax.vmap(run_episode, ...))` over seeds (and towns), as purejaxrl does.
+- `Explorer`: the library loop, `reset(key)` / `step(state, key)`, each jitted once (the guided
+  step and the simulation fused), for callers that drive the car call by call from their own code.
 
 Both produce the same `EpisodeTrace` for the same key (tested). Both pass the guided step only
 the newest camera frame: the context window lives, as VAE latents (NoMaD: raw frames), in the
@@ -136,6 +138,83 @@ def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: i
         "env_call_s_median": float(np.median(env_s[1:])) if num_calls > 1 else env_s[0],
     }
     return state, trace, timing, video
+
+
+class ExplorerState(NamedTuple):
+    """What `Explorer.step` carries from call to call."""
+
+    env_state: Any  # brax State of the town environment (obs["rgb"] is the newest camera frame)
+    memory: guidance.Memory  # database, CEM distribution, context latents, call counter
+
+
+class ExplorerInfo(NamedTuple):
+    waypoints: jax.Array  # (H, 2) executed plan, robot frame at the call
+    guidance: guidance.StepInfo  # candidates, their scores, whether guidance acted, ...
+
+
+class Explorer:
+    """Drive one car call by call from Python, at one compile.
+
+        explorer = Explorer(params, cfg, env)
+        state = explorer.reset(jax.random.key(0))
+        for key in jax.random.split(jax.random.key(1), 300):
+            state, info = explorer.step(state, key)
+        explorer.metrics(state)
+
+    `reset` and `step` are jitted once each. `step` is the guided step followed by the 20
+    simulation steps that track its plan, fused into one program, with the state donated (the
+    database is updated in place: do not reuse a state after passing it to `step`). Inputs are
+    placed on one device before the call, so a key from `jax.random.key`, a split, or numpy, and
+    a state from `reset` or from a previous `step`, all hit the same compiled program (a jitted
+    function compiles again when an input goes from uncommitted to committed).
+    """
+
+    def __init__(self, params: guidance.GuidanceParams, cfg: Preset, env, device=None):
+        self.cfg, self.env = cfg, env
+        self.device = device or jax.devices()[0]
+        self.params = jax.device_put(params, self.device)
+        oracle = guidance.needs_env(cfg)
+
+        def reset(params, key):
+            state = env.reset(key)
+            return ExplorerState(state, guidance.init_memory(params, cfg))
+
+        def step(params, state, key):
+            wp, memory, info = guidance._guided_step(params, cfg, state.env_state.obs["rgb"], state.memory, key,
+                                                     env=env if oracle else None,
+                                                     env_state=state.env_state if oracle else None)
+            return ExplorerState(env.step(state.env_state, wp), memory), ExplorerInfo(wp, info)
+
+        self._reset = jax.jit(reset)
+        self._step = jax.jit(step, donate_argnums=(1,))
+
+    def _key(self, key):
+        key = jnp.asarray(key) if isinstance(key, np.ndarray) else key
+        if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+            if key.shape != (2,) or key.dtype != jnp.uint32:
+                raise ValueError(f"key must be a jax.random.key (or a raw uint32 (2,) PRNGKey), got "
+                                 f"{key.dtype}{tuple(key.shape)}")
+            key = jax.random.wrap_key_data(key)
+        return jax.device_put(key, self.device)
+
+    def reset(self, key) -> ExplorerState:
+        """The car at a start pose drawn from `key`, an empty memory."""
+        return self._reset(self.params, self._key(key))
+
+    def step(self, state: ExplorerState, key) -> tuple[ExplorerState, ExplorerInfo]:
+        """One policy call: plan from the newest frame, then drive the plan (20 simulation steps)."""
+        return self._step(self.params, jax.device_put(state, self.device), self._key(key))
+
+    def metrics(self, state: ExplorerState) -> dict[str, float]:
+        """Area (m^2), path length (m), APL (m), PF (%), collisions and calls so far."""
+        m = {k: float(v) for k, v in state.env_state.metrics.items()}
+        return {"area_m2": m["area_m2"], "path_length_m": m["path_length_m"], "apl_m": m["apl_m"],
+                "pf_percent": m["pf_percent"], "collisions": int(m.get("collisions", 0)),
+                "policy_calls": int(m["policy_calls"])}
+
+    def compiles(self) -> int:
+        """How many programs `step` has compiled (1 in a steady loop)."""
+        return self._step._cache_size()
 
 
 def summarize(state, trace: EpisodeTrace) -> dict[str, Any]:

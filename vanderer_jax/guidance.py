@@ -96,7 +96,7 @@ class Memory(NamedTuple):
     # vanderer_nomad: the pair (raw frames, latents).
     context: Any = None
     has_context: Any = None  # () bool: `context` holds real frames (False until the first call)
-    db_stride: Any = None  # () int32: calls between database inserts now (doubles at each thinning)
+    db_stride: Any = None  # set by init_memory; () int32: calls between database inserts now (doubles at each thinning)
 
 
 class StepInfo(NamedTuple):
@@ -354,7 +354,7 @@ def geometric_novelty(points, visited, valid):
 
 def _insert(memory: Memory, cfg: Preset, latent) -> Memory:
     g = cfg.guidance
-    stride = memory.db_stride if memory.db_stride is not None else jnp.asarray(g.db_stride, jnp.int32)
+    stride = memory.db_stride
     do = (memory.calls % stride) == 0
     i = memory.insert_at
     db = jnp.where(do, memory.database.at[i].set(latent), memory.database)

@@ -1,7 +1,7 @@
 """A/B of whole guided steps under different configs (presets, or a preset with overrides), one
 process, calls interleaved (order flipped every round) so load drift hits every variant alike.
 
-    python benchmarks/preset_ab.py --variants "cpu;cpu_fast;cpu_fast:world_model.sample_steps=1"
+    python benchmarks/ab.py --variants "cpu;cpu_fast;cpu_fast:world_model.sample_steps=1"
 
 A variant is PRESET[:SECTION.FIELD=VALUE,...] (values parsed as Python literals). Random nets of
 the first variant's sizes, shared by every variant (only inference-time knobs may differ), full

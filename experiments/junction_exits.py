@@ -1,0 +1,223 @@
+"""Which way do the policies turn at junctions, and is the bias in the net or in the sampling?
+
+At junction-approach states (experiments/_junctions.py: the car on a lane's centre 15-30 m before
+a junction with >= 2 exits besides the U-turn; its 4 context views rendered at the true poses
+behind it), N plans are sampled from
+
+- our diffusion policy (the town's shipped fine-tune) with DDIM (the default sampler) and with
+  the literal DDPM chain, and
+- the NoMaD baseline (its own DDPM sampler, raw frames),
+
+and each plan's final waypoint is classified by the exit it ends in (`_junctions.classify_exit`),
+each exit as left / straight / right by the signed angle between the approach heading and the
+exit's direction (|angle| < 35 degrees: straight). The expert's choice at the same state is the
+share of exits taken by the data collector's own route rule (`data.planner.random_route` from the
+approach lane: a shortest route to a random goal 60-300 m away), over 400 routes.
+
+Per town and pooled: the share of plans that end in a left / straight / right exit (unclassified
+plans, still in the junction or back the way they came, counted apart), normalised by what each
+state offers (share of left exits among the exits present, etc.), and the same for the expert.
+
+If both samplers over the same net are biased alike, the bias is in the net (training, context or
+data), not in the sampling.
+
+    python experiments/junction_exits.py --states-per-town 50 --samples 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import _junctions as J  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CLASSES = ("left", "straight", "right")
+STRAIGHT_DEG = 35.0
+SAMPLERS = ("dp_ddim", "dp_ddpm", "nomad")
+LABEL = {"dp_ddim": "our DP, DDIM (default)", "dp_ddpm": "our DP, literal DDPM", "nomad": "NoMaD (DDPM)",
+         "expert": "expert route rule"}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--towns", default="town01,town02,town03,town04,town05")
+    p.add_argument("--states-per-town", type=int, default=50)
+    p.add_argument("--samples", type=int, default=32, help="plans per state and sampler")
+    p.add_argument("--routes", type=int, default=400, help="expert routes per state")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
+    p.add_argument("--tag", default="", help="suffix of the output files (e.g. the weights' name)")
+    p.add_argument("--out", default=os.path.join(HERE, "results", "junction_exits"))
+    return p.parse_args(argv)
+
+
+def exit_class(state: J.ApproachState, e: int) -> str:
+    """left / straight / right of exit `e`, from the approach heading."""
+    h = np.array([math.cos(float(state.pose[2])), math.sin(float(state.pose[2]))])
+    d = state.exit_dirs[e]
+    ang = math.degrees(math.atan2(h[0] * d[1] - h[1] * d[0], h @ d))
+    return "straight" if abs(ang) < STRAIGHT_DEG else ("left" if ang > 0 else "right")
+
+
+def expert_exits(state: J.ApproachState, n: int, seed: int) -> np.ndarray:
+    """(E,) share of `n` expert routes from the approach lane that leave by each exit."""
+    from vanderer_jax.data import planner
+    from vanderer_jax.data.expert import ExpertConfig
+    from vanderer_jax.env import towns
+
+    graph = planner.RoadGraph.from_town(towns.get_town(state.town))
+    ec = ExpertConfig()
+    rng = np.random.default_rng([seed, state.lane, 77])
+    counts = np.zeros(len(state.exit_nodes))
+    for _ in range(n):
+        path, _ = planner.random_route(graph, rng, (state.from_node, state.node), ec.min_route, ec.max_route)
+        if len(path) > 2 and path[2] in state.exit_nodes:
+            counts[state.exit_nodes.index(path[2])] += 1
+    return counts / max(counts.sum(), 1.0)
+
+
+def build(cfg, env):
+    """One jitted function: N final waypoints (robot frame) of each sampler at one state."""
+    import dataclasses
+
+    import jax
+
+    from vanderer_jax import guidance, policy
+
+    pc = {"dp_ddim": dataclasses.replace(cfg.policy, sampler="ddim"),
+          "dp_ddpm": dataclasses.replace(cfg.policy, sampler="ddpm")}
+    K, H = cfg.policy.num_diffusion_steps, cfg.policy.horizon
+    nc = cfg.nomad
+
+    def sample(params, town_index, poses, key, n):
+        frames = jax.vmap(lambda p: env.render_pose(town_index, p))(poses)  # (4, S, S, 3)
+        latents = guidance.encode_frames(params, cfg, frames)
+        c_t = policy.encode_context(params.policy, cfg.policy, latents)
+        k = jax.random.split(key, 4)
+        x_T = jax.random.normal(k[0], (n, H, 2))
+        chain = jax.random.normal(k[1], (K, n, H, 2))
+        out = {}
+        for name, p in pc.items():
+            acts = policy.denoise_actions(params.policy, p, c_t, x_T, chain if p.sampler == "ddpm" else None)
+            out[name] = policy.actions_to_waypoints(acts, p)[:, -1]
+        c_n = policy.encode_context_nomad(params.nomad, nc, frames[-nc.context_frames:])
+        xn = jax.random.normal(k[2], (n, nc.horizon, 2))
+        cn = jax.random.normal(k[3], (nc.num_diffusion_steps, n, nc.horizon, 2))
+        out["nomad"] = guidance.nomad_noise_to_waypoints(params, cfg, c_n, xn.reshape(n, -1), cn)[:, -1]
+        return out
+
+    return jax.jit(sample, static_argnums=(4,))
+
+
+def shares(rows, key):
+    """Pooled shares of plans per class (over classified plans) and of unclassified plans, and the
+    share each class has among the exits the states offer (the uniform-choice reference)."""
+    tot = {c: 0.0 for c in CLASSES}
+    offered = {c: 0.0 for c in CLASSES}
+    unclassified = []
+    for r in rows:
+        for c in CLASSES:
+            tot[c] += r[key][c]
+            offered[c] += r["offered"][c]
+        unclassified.append(r[key].get("unclassified", 0.0))
+    s = sum(tot.values())
+    o = sum(offered.values())
+    return ({c: tot[c] / s if s else float("nan") for c in CLASSES}, float(np.mean(unclassified)),
+            {c: offered[c] / o for c in CLASSES})
+
+
+def markdown(rows, towns, args, info) -> str:
+    lines = [f"# Junction exits of the policies ({args.preset} preset{', ' + args.tag if args.tag else ''})", "",
+             f"{info['states']} junction approaches ({args.states_per_town} per town, 15-30 m before the junction, "
+             f"seed {args.seed}), {args.samples} plans per state and sampler; a plan's exit is the one its final "
+             f"waypoint lies in; left / straight / right by the angle to the approach heading "
+             f"(straight: |angle| < {STRAIGHT_DEG:.0f} deg). Shares are over classified plans; 'unclassified' "
+             f"= plans ending in the junction disc or back the way they came. Expert: the data collector's route "
+             f"rule from the same lane ({args.routes} routes per state). 'offered': each class's share of the exits "
+             f"the states have (a uniform choice).", "",
+             "| town | who | left | straight | right | unclassified |", "|---|---|---|---|---|---|"]
+    for t in list(towns) + ["pooled"]:
+        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
+        if not rs:
+            continue
+        for key in (*SAMPLERS, "expert"):
+            sh, un, off = shares(rs, key)
+            lines.append(f"| {t} | {LABEL[key]} | {sh['left']:.2f} | {sh['straight']:.2f} | {sh['right']:.2f} "
+                         f"| {un:.2f} |")
+        lines.append(f"| {t} | offered | {off['left']:.2f} | {off['straight']:.2f} | {off['right']:.2f} | |")
+    lines += ["", f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    from tqdm import tqdm
+
+    from vanderer_jax import pretrained
+    from vanderer_jax.cli import enable_compilation_cache
+    from vanderer_jax.config import get_preset
+    from vanderer_jax.env import make_env
+
+    if args.states_per_town < 1 or args.samples < 1 or args.routes < 1:
+        raise SystemExit("--states-per-town, --samples and --routes must be >= 1")
+    enable_compilation_cache()
+    t0 = time.time()
+    town_names = [t for t in args.towns.split(",") if t]
+    base = get_preset(args.preset)
+    env = make_env(tuple(town_names), base.env)
+    states = {t: J.approach_states(t, args.states_per_town, args.seed) for t in town_names}
+    fn, rows, compile_s = None, [], 0.0
+    bar = tqdm(total=sum(len(v) for v in states.values()), desc="junction exits", unit="state")
+    for ti, town in enumerate(town_names):
+        params, cfg, _ = pretrained.load_params(base, "random", town=town, weights_dir=args.weights)
+        nparams, _, _ = pretrained.load_params(base, "nomad", town=town, weights_dir=args.weights)
+        params = params._replace(nomad=nparams.nomad)
+        if fn is None:
+            fn = build(cfg, env)
+        for si, st in enumerate(states[town]):
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), ti), si)
+            t1 = time.time()
+            out = jax.device_get(fn(params, ti, st.poses, key, args.samples))
+            if not rows:
+                compile_s = time.time() - t1
+            cls = [exit_class(st, e) for e in range(len(st.exit_nodes))]
+            row = {"town": town, "lane": st.lane, "node": st.node, "dist": st.dist, "exit_classes": cls,
+                   "offered": {c: cls.count(c) / len(cls) for c in CLASSES}}
+            for name in SAMPLERS:
+                lab = J.classify_exits(st, J.robot_to_world(st.pose, np.asarray(out[name])))
+                row[name] = {c: float(sum(cls[e] == c for e in lab if e >= 0)) / args.samples for c in CLASSES}
+                row[name]["unclassified"] = float(np.mean(lab < 0))
+                row[name + "_labels"] = lab.tolist()
+            ex = expert_exits(st, args.routes, args.seed)
+            row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
+            row["expert"]["unclassified"] = 0.0
+            rows.append(row)
+            bar.update(1)
+    bar.close()
+    info = {"states": len(rows), "seconds": time.time() - t0, "compile_seconds": compile_s}
+    stem = f"{args.out}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as f:
+        json.dump({"args": vars(args), "info": info, "states": rows}, f, indent=1)
+    text = markdown(rows, town_names, args, info)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
+    print(text)
+    print(f"wrote {stem}.json and {stem}.md")
+
+
+if __name__ == "__main__":
+    main()
