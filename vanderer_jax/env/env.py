@@ -20,7 +20,9 @@ Conventions
   `substep_xy` (substeps, 2) the car position after every simulation step of the last call,
   `coverage` (CoverageState), `in_collision` (bool, exact footprint test at the current pose),
   `collision_onsets` (int32, during the last call), `town` (int32 index into `env.town_names`),
-  `bad_action` (bool: the waypoints were not finite; the car then brakes where it is).
+  `bad_action` (bool: the waypoints were not finite; the car then brakes where it is),
+  `substep_pose` (substeps, 3) the pose after every simulation step and `substep_onset`
+  (substeps,) bool, whether a collision began at that step (for the collision analysis).
 * `State.pipeline_state` is an `EnvCore` holding everything `step` reads (MJX data, controller
   state, coverage, collision latch, town index). brax's AutoResetWrapper restores only
   `pipeline_state` and `obs`, so keeping all dynamic state there makes auto-reset exact;
@@ -314,6 +316,8 @@ class VandererEnv(Env):
         info = self._info(core, pose, jnp.broadcast_to(pose[:2], (self.cfg.substeps, 2)),
                           latch, jnp.zeros((), jnp.int32))
         info["bad_action"] = jnp.zeros((), bool)
+        info["substep_pose"] = jnp.broadcast_to(pose, (self.cfg.substeps, 3))
+        info["substep_onset"] = jnp.zeros((self.cfg.substeps,), bool)
         zero = jnp.zeros((), jnp.float32)
         return State(pipeline_state=core, obs=obs, reward=zero, done=zero,
                      metrics=cov.metrics(c), info=info)
@@ -347,10 +351,11 @@ class VandererEnv(Env):
             onset = hit & ~latch
             latch = hit | (latch & ~clear)
             c = cov.update_coverage(c, pose[:2], new[:2])
-            return (d, cs, c, latch), (new[:2], onset)
+            return (d, cs, c, latch), (new, onset)
 
         carry0 = (core.data, ctl.begin_call(core.ctrl), core.coverage, core.latch)
-        (d, cs, c, latch), (xy, onsets) = jax.lax.scan(substep, carry0, None, length=self.cfg.substeps)
+        (d, cs, c, latch), (poses, onsets) = jax.lax.scan(substep, carry0, None, length=self.cfg.substeps)
+        xy = poses[:, :2]
         n_onsets = jnp.sum(onsets).astype(jnp.int32)
         c = cov.record_call(c, n_onsets)
         core = EnvCore(data=d, ctrl=cs, coverage=c, latch=latch, town=core.town)
@@ -360,6 +365,7 @@ class VandererEnv(Env):
         info = dict(state.info)  # keep what wrappers put there
         info.update(self._info(core, pose, xy, hit_now, n_onsets))
         info["bad_action"] = ~finite
+        info["substep_pose"], info["substep_onset"] = poses, onsets
         return state.replace(pipeline_state=core, obs=obs, reward=cov.area_m2(c) - area0,
                              done=jnp.zeros_like(state.done), metrics=cov.metrics(c), info=info)
 
