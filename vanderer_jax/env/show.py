@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
@@ -19,8 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose", default=None, help="x,y,yaw (metres, metres, radians): also render the ego view")
     parser.add_argument("--start-pose", type=int, default=None, metavar="SEED",
                         help="use the town's start pose of this seed as --pose")
-    parser.add_argument("--size", type=int, default=128, help="ego view size in pixels (default 128)")
-    parser.add_argument("--map-size", type=int, default=800, help="map side in pixels (default 800)")
+    parser.add_argument("--size", type=int, default=128, help="ego view size in pixels")
+    parser.add_argument("--map-size", type=int, default=800, help="map side in pixels")
 
 
 def parse_pose(text: str) -> np.ndarray:
@@ -34,6 +35,41 @@ def parse_pose(text: str) -> np.ndarray:
     return np.asarray(vals, np.float32)
 
 
+ROAD_TOLERANCE_M = 0.5  # the drawn asphalt's antialiased edge
+
+
+def road_distance(town, xy) -> float:
+    """Metres from point `xy` to the nearest asphalt (0 on a road or in a junction): the distance
+    to each road's centre line less its half width, and to each junction less its asphalt disc
+    (the ground raster's: 0.8 x the junction radius)."""
+    p = np.asarray(xy, np.float64)[:2]
+    best = np.inf
+    for line, hw in zip(town.edge_polylines, town.edge_halfwidth):
+        a, b = np.asarray(line[:-1], np.float64), np.asarray(line[1:], np.float64)
+        ab = b - a
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+        d = np.linalg.norm(a + t[:, None] * ab - p, axis=1).min()
+        best = min(best, d - float(hw))
+    d_nodes = np.linalg.norm(np.asarray(town.nodes, np.float64) - p, axis=1) - 0.8 * np.asarray(town.node_radius)
+    return float(max(0.0, min(best, d_nodes.min())))
+
+
+def pose_warning(town_name: str, pose) -> str | None:
+    """Why a pose is a strange place for the car (outside the town, off the road), or None."""
+    from vanderer_jax.env import towns
+
+    town = towns.get_town(town_name)
+    x, y = float(pose[0]), float(pose[1])
+    if not (0 <= x <= town.extent and 0 <= y <= town.extent):
+        return f"pose ({x:g}, {y:g}) lies outside {town_name} (0..{town.extent:g} m)"
+    d = road_distance(town, (x, y))
+    if d > ROAD_TOLERANCE_M:
+        return f"pose ({x:g}, {y:g}) is off the road in {town_name} (nearest asphalt {d:.1f} m away)"
+    if towns.car_collides(town, x, y, float(pose[2]), margin=0.0):
+        return f"pose ({x:g}, {y:g}, {float(pose[2]):g}) puts the car into a curb or building of {town_name}"
+    return None
+
+
 def compose(town_name: str, pose=None, size: int = 128, map_size: int = 800) -> np.ndarray:
     """The map image, with the ego view at `pose` (scaled up to the map's height) beside it."""
     import cv2
@@ -44,8 +80,6 @@ def compose(town_name: str, pose=None, size: int = 128, map_size: int = 800) -> 
     if pose is None:
         return maps.draw_map(town, size_px=map_size)
     pose = np.asarray(pose, np.float32)
-    if not (0 <= pose[0] <= town.extent and 0 <= pose[1] <= town.extent):
-        raise ValueError(f"--pose {pose[:2].tolist()} lies outside {town_name} (0..{town.extent:g} m)")
     if not (8 <= size <= 1024 and size % 8 == 0):
         raise ValueError(f"--size must be a multiple of 8 in [8, 1024], got {size}")
     m = maps.draw_map(town, size_px=map_size)
@@ -153,6 +187,8 @@ def run(args: argparse.Namespace) -> int:
         if pose is not None:
             raise ValueError("give either --pose or --start-pose, not both")
         pose = towns.get_town(args.town).start_poses(args.start_pose, 1)[0]
+    elif pose is not None and (warning := pose_warning(args.town, pose)):
+        print(f"vanderer show: warning: {warning}", file=sys.stderr)
     img = compose(args.town, pose, args.size, args.map_size)
     maps.save_png(img, args.out)
     print(f"wrote {args.out} ({img.shape[1]}x{img.shape[0]})" + (f", pose {np.round(pose, 2).tolist()}" if pose is not None else ""))
