@@ -10,6 +10,7 @@ rollout and database: about half the step), `tiny` (tests).
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
@@ -65,6 +66,39 @@ def _check(cond: bool, msg: str) -> None:
         raise ValueError(msg)
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+# what each annotation allows: (test, words for the error)
+_TYPES = {
+    "int": (_is_int, "an int"),
+    "int | None": (lambda v: v is None or _is_int(v), "None or an int"),
+    "float": (_is_real, "a number"),
+    "bool": (lambda v: isinstance(v, bool), "a bool"),
+    "str": (lambda v: isinstance(v, str), "a str"),
+    "tuple[int, ...]": (lambda v: isinstance(v, (tuple, list)) and all(map(_is_int, v)), "a tuple of ints"),
+    "tuple[float, float]": (lambda v: isinstance(v, (tuple, list)) and len(v) == 2 and all(map(_is_real, v)),
+                            "a pair of numbers"),
+}
+
+
+def _check_types(obj) -> None:
+    """Every field holds a value of its annotated type (`num_candidates=4.5` is an error here,
+    not an obscure one at trace time)."""
+    for f in dataclasses.fields(obj):
+        rule = _TYPES.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""))
+        if rule is None:
+            continue
+        ok, want = rule
+        v = getattr(obj, f.name)
+        _check(ok(v), f"{type(obj).__name__}.{f.name} must be {want}, got {v!r}")
+
+
 def _positive(obj, *names: str) -> None:
     for n in names:
         v = getattr(obj, n)
@@ -98,6 +132,7 @@ class VAEConfig:
     recon_loss: str = "mse"  # "mse", "l1" or "mse+l1"
 
     def __post_init__(self):
+        _check_types(self)
         _positive(self, "image_size", "latent_channels", "scale_factor", "norm_groups")
         _check(self.recon_loss in ("mse", "l1", "mse+l1"),
                f"VAEConfig.recon_loss must be 'mse', 'l1' or 'mse+l1', got {self.recon_loss!r}")
@@ -143,6 +178,7 @@ class PolicyConfig:
     INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sampler", "sampler_steps")
 
     def __post_init__(self):
+        _check_types(self)
         _positive(self, "context_frames", "horizon", "patch_size", "width", "depth", "heads",
                   "kernel_size", "n_groups", "num_diffusion_steps", "waypoint_spacing", "mlp_ratio")
         _check_sampler(self)
@@ -191,6 +227,7 @@ class NoMaDConfig:
     INFERENCE_ONLY: ClassVar[tuple[str, ...]] = ("sampler", "sampler_steps")
 
     def __post_init__(self):
+        _check_types(self)
         _positive(self, "context_frames", "horizon", "image_size", "encoding_size", "depth", "heads",
                   "num_diffusion_steps", "num_samples", "width_mult", "depth_mult")
         _check_sampler(self)
@@ -235,6 +272,7 @@ class WorldModelConfig:
     unroll: bool = False
 
     def __post_init__(self):
+        _check_types(self)
         _check(isinstance(self.unroll, bool), f"WorldModelConfig.unroll must be a bool, got {self.unroll!r}")
         _positive(self, "context_frames", "patch_size", "width", "depth", "heads", "max_offset",
                   "num_train_timesteps", "sample_steps", "action_scale", "frequency_embed_dim")
@@ -289,13 +327,16 @@ class GuidanceConfig:
     score_executed: bool = False
 
     def __post_init__(self):
+        _check_types(self)
         _check(self.strategy in STRATEGIES,
                f"GuidanceConfig.strategy must be one of {STRATEGIES}, got {self.strategy!r}")
         _check(self.cost in COSTS, f"GuidanceConfig.cost must be one of {COSTS}, got {self.cost!r}")
         _check(self.descriptor in DESCRIPTORS,
                f"GuidanceConfig.descriptor must be one of {DESCRIPTORS}, got {self.descriptor!r}")
         _positive(self, "num_candidates", "top_r", "cem_iters", "reset_period", "min_std",
-                  "db_capacity", "db_stride", "top_k_fraction", "match_stride", "rollout_stride")
+                  "db_capacity", "db_stride", "top_k_fraction", "match_stride", "rollout_stride",
+                  "rnd_steps", "rnd_lr", "grad_steps", "grad_lr", "soft_temperature", "nomad_samples",
+                  "visited_capacity")
         _check(self.top_r <= self.num_candidates,
                f"GuidanceConfig.top_r={self.top_r} cannot exceed num_candidates={self.num_candidates}")
         _check(0 < self.top_k_fraction <= 1, "GuidanceConfig.top_k_fraction must be in (0, 1]")
@@ -335,10 +376,14 @@ class EnvConfig:
     num_start_poses: int = 128  # lane start poses per town that reset() draws from
 
     def __post_init__(self):
+        _check_types(self)
         _positive(self, "image_size", "fov_deg", "sim_dt", "substeps", "cruise_speed", "max_speed",
                   "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k",
                   "max_accel", "max_decel", "contact_boxes", "num_start_poses")
         _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")
+        # one simulation step of more than a second is not a simulation (the PID and the contacts
+        # assume small steps); the shipped runs use 0.05 s
+        _check(self.sim_dt <= 1.0, f"EnvConfig.sim_dt must be in (0, 1] seconds, got {self.sim_dt!r}")
 
 
 @dataclass(frozen=True)
@@ -350,6 +395,35 @@ class Preset:
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
+
+    def __post_init__(self):
+        _check(isinstance(self.name, str), f"Preset.name must be a str, got {self.name!r}")
+        for f, cls in (("vae", VAEConfig), ("policy", PolicyConfig), ("nomad", NoMaDConfig),
+                       ("world_model", WorldModelConfig), ("guidance", GuidanceConfig), ("env", EnvConfig)):
+            _check(isinstance(getattr(self, f), cls),
+                   f"Preset.{f} must be a {cls.__name__}, got {type(getattr(self, f)).__name__}")
+        # the sections must fit each other (else the first guided step fails, or a net reads
+        # frames of another size)
+        v, p, n, w, g, e = self.vae, self.policy, self.nomad, self.world_model, self.guidance, self.env
+        _check(p.context_frames == w.context_frames,
+               f"Preset {self.name!r}: policy.context_frames={p.context_frames} must equal "
+               f"world_model.context_frames={w.context_frames} (both read the same context window)")
+        _check(e.image_size == v.image_size,
+               f"Preset {self.name!r}: env.image_size={e.image_size} must equal vae.image_size="
+               f"{v.image_size} (the VAE encodes the env's frames)")
+        _check(e.image_size == n.image_size,
+               f"Preset {self.name!r}: env.image_size={e.image_size} must equal nomad.image_size="
+               f"{n.image_size} (NoMaD reads the env's frames)")
+        for sec, ps in (("policy", p.patch_size), ("world_model", w.patch_size)):
+            _check(v.latent_size % ps == 0,
+                   f"Preset {self.name!r}: the latent side vae.image_size/8={v.latent_size} must divide "
+                   f"by {sec}.patch_size={ps}")
+        _check(p.horizon % g.rollout_stride == 0,
+               f"Preset {self.name!r}: guidance.rollout_stride={g.rollout_stride} must divide "
+               f"policy.horizon={p.horizon}")
+        _check(g.rollout_stride <= w.max_offset,
+               f"Preset {self.name!r}: guidance.rollout_stride={g.rollout_stride} must be <= "
+               f"world_model.max_offset={w.max_offset} (the largest offset the world model knows)")
 
     def replace(self, **sections) -> "Preset":
         """`preset.replace(guidance={"num_candidates": 8})` -> a new preset, validated."""
