@@ -2,8 +2,10 @@
 
 Two drivers over the same pure pieces:
 
-- `explore(...)`: a Python loop over policy calls that calls the jitted `env.step` and the jitted
-  guided step, with a progress bar; records everything a run report needs.
+- `explore(...)` / `explore_calls(...)`: a Python loop over policy calls that calls the jitted
+  `env.step` and the jitted guided step, with a progress bar; records everything a run report
+  needs; `explore_calls` stops cleanly between calls (Ctrl-C, a `stop()` hook) and keeps the
+  calls done.
 - `run_episode(...)`: the whole run as ONE jittable function (`lax.scan` over calls), for batched
   sweeps: `jax.jit(jax.vmap(run_episode, ...))` over seeds (and towns), as purejaxrl does.
 - `Explorer`: the library loop, `reset(key)` / `step(state, key)`, each jitted once (the guided
@@ -100,44 +102,86 @@ def run_episode_jit(params, cfg, env, key, num_calls):
     return run_episode(params, cfg, env, key, num_calls)
 
 
-def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
-            progress: bool = True, record_frames: bool = False):
-    """Python-loop driver with a progress bar. Returns (final state, trace, timing, frames)."""
+class ExploreResult(NamedTuple):
+    """What `explore_calls` returns. `state` and `trace` are those after the last completed call
+    (None when none completed)."""
+
+    state: Any
+    trace: EpisodeTrace | None
+    timing: dict
+    frames: list
+    calls_done: int
+    interrupted: bool  # stopped early (KeyboardInterrupt, or `stop()` returned True)
+
+
+def explore_calls(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
+                  progress: bool = True, record_frames: bool = False, on_call=None, stop=None) -> ExploreResult:
+    """The Python-loop driver, stoppable between policy calls.
+
+    `on_call(calls_done)` runs after each call; `stop()` is asked before each call (True: stop).
+    A KeyboardInterrupt inside a call ends the loop too: the result holds the calls completed
+    before it (a call is recorded whole or not at all).
+    """
     from tqdm.auto import tqdm
 
     k_reset, k_run = jax.random.split(key)
-    step_env = jax.jit(env.step)
-    oracle = guidance.needs_env(cfg)
-    # memory is donated: the step updates the database ring buffer and latent cache in place
-    step_policy = guidance.make_guided_step(cfg, donate=True, env=env if oracle else None)
-    state = jax.jit(env.reset)(k_reset)
-    memory = guidance.init_memory(params, cfg)
-    start = _pose(state)
-    keys = jax.random.split(k_run, num_calls)
-    recs, video = [], []
-    policy_s, env_s = [], []
-    for i in tqdm(range(num_calls), disable=not progress, desc=f"explore {cfg.guidance.strategy}",
-                  unit="call"):
-        t0 = time.perf_counter()
-        wp, memory, info = step_policy(params, state.obs["rgb"], memory, keys[i], state if oracle else None)
-        wp.block_until_ready()
-        t1 = time.perf_counter()
-        state = step_env(state, wp)
-        state.obs["rgb"].block_until_ready()
-        t2 = time.perf_counter()
-        policy_s.append(t1 - t0)
-        env_s.append(t2 - t1)
-        recs.append(_record(state, wp, info))
-        if record_frames:
-            video.append(np.asarray(state.obs["rgb"]))
-    stacked = [jnp.stack(x) for x in zip(*recs)]
-    trace = EpisodeTrace(*stacked, start_pose=start)
+    recs, video, policy_s, env_s = [], [], [], []
+    committed, start, interrupted = (None, 0), None, False
+    bar = tqdm(total=num_calls, disable=not progress, desc=f"explore {cfg.guidance.strategy}", unit="call")
+    try:
+        step_env = jax.jit(env.step)
+        oracle = guidance.needs_env(cfg)
+        # memory is donated: the step updates the database and the latent cache in place
+        step_policy = guidance.make_guided_step(cfg, donate=True, env=env if oracle else None)
+        state = jax.jit(env.reset)(k_reset)
+        memory = guidance.init_memory(params, cfg)
+        start = _pose(state)
+        keys = jax.random.split(k_run, num_calls)
+        for i in range(num_calls):
+            if stop is not None and stop():
+                interrupted = True
+                break
+            t0 = time.perf_counter()
+            wp, memory, info = step_policy(params, state.obs["rgb"], memory, keys[i], state if oracle else None)
+            wp.block_until_ready()
+            t1 = time.perf_counter()
+            state = step_env(state, wp)
+            state.obs["rgb"].block_until_ready()
+            t2 = time.perf_counter()
+            if record_frames:
+                video.append(np.asarray(state.obs["rgb"]))
+            policy_s.append(t1 - t0)
+            env_s.append(t2 - t1)
+            recs.append(_record(state, wp, info))
+            committed = (state, len(recs))  # one store: an interrupt before it drops this call
+            bar.update(1)
+            if on_call is not None:
+                on_call(i + 1)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    state, n = committed
+    if n == 0:
+        return ExploreResult(None, None, {}, [], 0, interrupted)
+    recs, policy_s, env_s, video = recs[:n], policy_s[:n], env_s[:n], video[:n]
+    trace = EpisodeTrace(*[jnp.stack(x) for x in zip(*recs)], start_pose=start)
     timing = {
         "first_policy_call_s": policy_s[0],  # includes compilation (or a persistent-cache load)
-        "policy_call_s_median": float(np.median(policy_s[1:])) if num_calls > 1 else policy_s[0],
-        "env_call_s_median": float(np.median(env_s[1:])) if num_calls > 1 else env_s[0],
+        "policy_call_s_median": float(np.median(policy_s[1:])) if n > 1 else policy_s[0],
+        "env_call_s_median": float(np.median(env_s[1:])) if n > 1 else env_s[0],
     }
-    return state, trace, timing, video
+    return ExploreResult(state, trace, timing, video, n, interrupted)
+
+
+def explore(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
+            progress: bool = True, record_frames: bool = False):
+    """Python-loop driver with a progress bar. Returns (final state, trace, timing, frames);
+    a KeyboardInterrupt propagates (`explore_calls` keeps the calls done instead)."""
+    r = explore_calls(params, cfg, env, key, num_calls, progress=progress, record_frames=record_frames)
+    if r.interrupted:
+        raise KeyboardInterrupt
+    return r.state, r.trace, r.timing, r.frames
 
 
 class ExplorerState(NamedTuple):

@@ -229,75 +229,23 @@ class CtrlC:
 
 def explore_loop(params, cfg, env, key, num_calls: int, progress: bool = True, record_frames: bool = False,
                  on_call=None, ctrl_c: CtrlC | None = None):
-    """`explore.explore`'s loop, stopping cleanly on Ctrl-C between policy calls.
+    """`explore.explore_calls` under Ctrl-C handling: the first call (compilation) stops at once,
+    later ones after they finish (a second Ctrl-C at once).
 
-    The same pieces in the same order as `explore.explore` (so the same run for the same key).
-    Returns (state, trace, timing, frames, calls_done, interrupted); state and trace are those after
-    the last completed call (None when no call completed). `on_call(calls_done)` runs after each.
-    `ctrl_c`: the caller's `CtrlC`, entered (default: one of its own).
-    """
+    Returns (state, trace, timing, frames, calls_done, interrupted) (`explore.ExploreResult`)."""
     if ctrl_c is None:
         with CtrlC() as ctrl_c:
             return explore_loop(params, cfg, env, key, num_calls, progress, record_frames, on_call, ctrl_c)
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-    from tqdm.auto import tqdm
+    from vanderer_jax import explore
 
-    from vanderer_jax import explore, guidance
+    def after_call(done):
+        ctrl_c.defer = True
+        if on_call is not None:
+            on_call(done)
 
-    k_reset, k_run = jax.random.split(key)
-    recs, video, policy_s, env_s = [], [], [], []
-    committed = (None, 0)  # (env state after the last recorded call, calls recorded)
-    interrupted = False
-    bar = tqdm(total=num_calls, disable=not progress, desc=f"explore {cfg.guidance.strategy}", unit="call")
-    try:
-        step_env = jax.jit(env.step)
-        oracle = guidance.needs_env(cfg)
-        # memory is donated: the step updates the database ring buffer and latent cache in place
-        step_policy = guidance.make_guided_step(cfg, donate=True, env=env if oracle else None)
-        state = jax.jit(env.reset)(k_reset)
-        memory = guidance.init_memory(params, cfg)
-        start = explore._pose(state)
-        keys = jax.random.split(k_run, num_calls)
-        for i in range(num_calls):
-            if ctrl_c.requested:
-                interrupted = True
-                break
-            t0 = time.perf_counter()
-            wp, memory, info = step_policy(params, state.obs["rgb"], memory, keys[i], state if oracle else None)
-            wp.block_until_ready()
-            t1 = time.perf_counter()
-            state = step_env(state, wp)
-            state.obs["rgb"].block_until_ready()
-            t2 = time.perf_counter()
-            if record_frames:
-                video.append(np.asarray(state.obs["rgb"]))
-            policy_s.append(t1 - t0)
-            env_s.append(t2 - t1)
-            recs.append(explore._record(state, wp, info))
-            # one store: a Ctrl-C before it leaves the lists one call ahead (trimmed below)
-            committed = (state, len(recs))
-            bar.update(1)
-            # Ctrl-C stops the first call (compilation) at once, later ones after they finish
-            ctrl_c.defer = True
-            if on_call is not None:
-                on_call(i + 1)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        bar.close()
-    state, n = committed
-    if n == 0:
-        return None, None, {}, [], 0, interrupted
-    recs, policy_s, env_s, video = recs[:n], policy_s[:n], env_s[:n], video[:n]
-    trace = explore.EpisodeTrace(*[jnp.stack(x) for x in zip(*recs)], start_pose=start)
-    timing = {
-        "first_policy_call_s": policy_s[0],  # includes compilation (or a persistent-cache load)
-        "policy_call_s_median": float(np.median(policy_s[1:])) if n > 1 else policy_s[0],
-        "env_call_s_median": float(np.median(env_s[1:])) if n > 1 else env_s[0],
-    }
-    return state, trace, timing, video, n, interrupted
+    return tuple(explore.explore_calls(params, cfg, env, key, num_calls, progress=progress,
+                                       record_frames=record_frames, on_call=after_call,
+                                       stop=lambda: ctrl_c.requested))
 
 
 class _Progress:
