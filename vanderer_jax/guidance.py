@@ -39,6 +39,13 @@ env_state=state)`. They read the evaluation-only pose, so they are upper bounds,
 
 Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
 
+Faults (docs/failures.md). Frames must be uint8 and memory must fit the config (static checks
+at trace time: a one-line ValueError). A non-finite frame latent never enters the context or the
+database: the call plans from the previous context (`StepInfo.nonfinite_frame`, counted in
+`Memory.nonfinite_frames`). A non-finite executed plan becomes a stop (all zeros; NoMaD: its first
+finite sample). Either sets `StepInfo.nonfinite`. All guards are selects: finite inputs give the
+same numbers as without them.
+
 Latent cache. `frames` may be either
   (T+1, S, S, 3) uint8, the context frames oldest first: all T+1 are VAE-encoded (the original
              semantics) and their latents replace `memory.context`; or
@@ -97,6 +104,8 @@ class Memory(NamedTuple):
     context: Any = None
     has_context: Any = None  # () bool: `context` holds real frames (False until the first call)
     db_stride: Any = None  # set by init_memory; () int32: calls between database inserts now (doubles at each thinning)
+    # () int32: calls whose frame latents were not finite (kept out of the context and database)
+    nonfinite_frames: Any = None
 
 
 class StepInfo(NamedTuple):
@@ -105,8 +114,10 @@ class StepInfo(NamedTuple):
     chosen: jax.Array  # () int32, index of the executed candidate when one was executed, else -1
     executed_novelty: jax.Array  # () novelty of the executed plan as the VCM scored it (nan if unscored)
     guided: jax.Array  # () bool: guidance changed the distribution this call
-    nonfinite: jax.Array  # () bool: non-finite scores were seen and ignored
+    nonfinite: jax.Array  # () bool: non-finite values (frame latent, scores or plan) were seen and kept out
     spread: jax.Array  # () metres: std of the candidates' final waypoints
+    # () bool: the frame's latent was not finite: the previous context was kept, nothing inserted
+    nonfinite_frame: Any = None
 
 
 def _num_candidates(cfg: Preset) -> int:
@@ -162,6 +173,7 @@ def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
         cem=cem.init(2 * _denoiser_config(cfg).horizon),
         calls=jnp.zeros((), jnp.int32),
         db_stride=jnp.asarray(g.db_stride, jnp.int32),
+        nonfinite_frames=jnp.zeros((), jnp.int32),
         rnd_predictor=pred,
         rnd_opt=opt,
     )
@@ -352,10 +364,11 @@ def geometric_novelty(points, visited, valid):
 # the guided step
 
 
-def _insert(memory: Memory, cfg: Preset, latent) -> Memory:
+def _insert(memory: Memory, cfg: Preset, latent, ok=True) -> Memory:
+    """Insert `latent` if this call is on the insert grid and `ok` (its frame was finite)."""
     g = cfg.guidance
     stride = memory.db_stride
-    do = (memory.calls % stride) == 0
+    do = ((memory.calls % stride) == 0) & ok
     i = memory.insert_at
     db = jnp.where(do, memory.database.at[i].set(latent), memory.database)
     valid = jnp.where(do, memory.valid.at[i].set(True), memory.valid)
@@ -395,12 +408,52 @@ def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
     return memory._replace(rnd_predictor=pred, rnd_opt=st)
 
 
+def _safe_plan(wp):
+    """(wp, bad): `wp` where every waypoint is finite, else a stop (all zeros: the car brakes and
+    stays where it is, as the env does with a non-finite plan). A select: finite plans pass as they are."""
+    ok = jnp.all(jnp.isfinite(wp))
+    return jnp.where(ok, wp, jnp.zeros_like(wp)), ~ok
+
+
+def _count_frame(memory: Memory, frame_ok) -> Memory:
+    if memory.nonfinite_frames is None:
+        return memory
+    return memory._replace(nonfinite_frames=(memory.nonfinite_frames + (~frame_ok).astype(jnp.int32)))
+
+
+def _keep_finite_context(mem0: Memory, memory: Memory, latents, strategy: str):
+    """Non-finite context latents (the frame's encoding diverged) never enter the context: this
+    call plans from the previous call's context (zeros before the first finite frame) and the
+    cache keeps it. Returns (latents, memory, frame_ok); selects only, so finite frames pass as
+    they are."""
+    frame_ok = jnp.all(jnp.isfinite(latents))
+    if mem0.context is None:  # no cache: nothing to fall back to but a blank context
+        latents = jnp.where(frame_ok, latents, jnp.zeros_like(latents))
+        return latents, memory._replace(context=latents), frame_ok
+    prev = mem0.context[1] if strategy == "vanderer_nomad" else mem0.context
+    latents = jnp.where(frame_ok, latents, prev)
+    context = jax.tree.map(lambda a, b: jnp.where(frame_ok, a, b), memory.context, mem0.context)
+    has = jnp.where(frame_ok, memory.has_context, mem0.has_context)
+    return latents, memory._replace(context=context, has_context=has), frame_ok
+
+
+def _check_step_inputs(cfg: Preset, frames, memory: Memory) -> None:
+    """Static checks (dtype, shapes) at trace time: free under jit."""
+    if not hasattr(frames, "dtype") or not hasattr(frames, "ndim"):
+        raise ValueError(f"frames must be a uint8 array, got {type(frames).__name__}")
+    if frames.ndim not in (3, 4):
+        raise ValueError(f"frames must be (T+1, S, S, 3) context frames or (S, S, 3) the newest frame, "
+                         f"got shape {tuple(frames.shape)}")
+    validate_inputs(cfg, frames, memory, newest_only=frames.ndim == 3)
+
+
 def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,
                  env_state=None, score_fn=None):
     g = cfg.guidance
     strategy = g.strategy
     if strategy in ORACLES and (env is None or env_state is None):
         raise ValueError(f"strategy {strategy!r} is a privileged diagnostic: pass env= and env_state=")
+    _check_step_inputs(cfg, frames, memory)
     n = _num_candidates(cfg)
     k_chain, k_iter, k_final, k_wm, k_final_chain = jax.random.split(key, 5)
     dp = _denoiser_config(cfg)  # the policy whose noise is searched (ours, or NoMaD's)
@@ -412,22 +465,32 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         x_T = jax.random.normal(k_final, (n, cfg.nomad.horizon, 2))
         chain = jax.random.normal(k_chain, (cfg.nomad.num_diffusion_steps, n, cfg.nomad.horizon, 2))
         cands = nomad_noise_to_waypoints(params, cfg, c_t, x_T.reshape(n, -1), chain)
+        # the first sample is executed; if it is not finite, the first finite one, else a stop
+        row_ok = jnp.all(jnp.isfinite(cands.reshape(n, -1)), axis=1)
+        first = jnp.argmax(row_ok).astype(jnp.int32)  # 0 when sample 0 is finite (or none is)
+        wp, _ = _safe_plan(cands[first])
         info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=cands,
-                        chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
-                        guided=jnp.array(False), nonfinite=jnp.array(False),
-                        spread=candidate_spread(cands))
+                        chosen=first, executed_novelty=jnp.array(jnp.nan),
+                        guided=jnp.array(False), nonfinite=~jnp.all(row_ok),
+                        spread=candidate_spread(cands), nonfinite_frame=jnp.array(False))
         memory = memory._replace(calls=memory.calls + 1)
-        return cands[0], memory, info
+        return wp, memory, info
 
+    mem0 = memory
     if strategy == "vanderer_nomad":
         raw, m_raw = context_frames_raw(frames, memory._replace(context=memory.context[0]))
         latents, m_lat = context_latents(params, cfg, frames, memory._replace(context=memory.context[1]))
         memory = m_lat._replace(context=(m_raw.context, m_lat.context))
-        c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, raw)
     else:
         latents, memory = context_latents(params, cfg, frames, memory)
+    latents, memory, frame_ok = _keep_finite_context(mem0, memory, latents, strategy)
+    memory = _count_frame(memory, frame_ok)
+    if strategy == "vanderer_nomad":
+        c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, memory.context[0])
+    else:
         c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
-    memory = _insert(memory, cfg, latents[-1])  # the current view is "visited" from now on
+    # the current view is "visited" from now on (unless its latent is not finite)
+    memory = _insert(memory, cfg, latents[-1], frame_ok)
     if strategy == "oracle_novelty":
         slot = memory.calls % g.visited_capacity
         memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
@@ -478,11 +541,12 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     base = cem.init(2 * h_steps)
     if strategy == "random":
         wp = propose(cem.sample(base, k_final, 1))
+        safe, bad = _safe_plan(wp[0])
         info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=jnp.repeat(wp, n, 0),
                         chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
-                        guided=jnp.array(False), nonfinite=jnp.array(False),
-                        spread=jnp.zeros(()))
-        return wp[0], memory._replace(calls=memory.calls + 1), info
+                        guided=jnp.array(False), nonfinite=bad | ~frame_ok,
+                        spread=jnp.zeros(()), nonfinite_frame=~frame_ok)
+        return safe, memory._replace(calls=memory.calls + 1), info
 
     if strategy in ("greedy", "rnd", "oracle_path"):
         flat = cem.sample(base, k_iter, n)
@@ -495,10 +559,12 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
         chosen = jnp.where(any_finite, best, 0)
         if strategy == "rnd":
             memory = _train_rnd(params, cfg, memory)
+        safe, bad = _safe_plan(cands[chosen])
         info = StepInfo(novelty=scores, candidates=cands, chosen=chosen,
                         executed_novelty=scores[chosen], guided=any_finite,
-                        nonfinite=nonfinite, spread=candidate_spread(cands))
-        return cands[chosen], memory._replace(calls=memory.calls + 1), info
+                        nonfinite=nonfinite | bad | ~frame_ok, spread=candidate_spread(cands),
+                        nonfinite_frame=~frame_ok)
+        return safe, memory._replace(calls=memory.calls + 1), info
 
     # --- persistent-distribution strategies: vanderer, vanderer_nomad, no_frm, no_dp, grad
     state = memory.cem
@@ -557,10 +623,12 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
     calls = memory.calls + 1
     reset = (calls % g.reset_period) == 0
     state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)
+    safe, bad = _safe_plan(wp[0])
     info = StepInfo(novelty=scores, candidates=cands, chosen=jnp.array(-1, jnp.int32),
-                    executed_novelty=executed_novelty, guided=guided, nonfinite=nonfinite,
-                    spread=candidate_spread(cands))
-    return wp[0], memory._replace(cem=state, calls=calls), info
+                    executed_novelty=executed_novelty, guided=guided,
+                    nonfinite=nonfinite | bad | ~frame_ok, spread=candidate_spread(cands),
+                    nonfinite_frame=~frame_ok)
+    return safe, memory._replace(cem=state, calls=calls), info
 
 
 guided_step = jax.jit(_guided_step, static_argnames=("cfg", "env"))
@@ -615,7 +683,7 @@ def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_on
     `newest_only=True` checks the latent-cache form: (..., S, S, 3), the newest frame only.
     """
     s = cfg.vae.image_size
-    t1 = cfg.policy.context_frames
+    t1 = cfg.nomad.context_frames if cfg.guidance.strategy == "nomad" else cfg.policy.context_frames
     shape = tuple(frames.shape)
     if newest_only:
         if shape[-3:] != (s, s, 3):
@@ -625,9 +693,11 @@ def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_on
         raise ValueError(f"frames must have shape (..., {t1}, {s}, {s}, 3) (context frames, oldest first, "
                          f"uint8 RGB), got {shape}")
     if frames.dtype != jnp.uint8:
-        raise ValueError(f"frames must be uint8 RGB, got dtype {frames.dtype}")
+        raise ValueError(f"frames must be uint8 RGB (0-255), got dtype {frames.dtype}: a float, int or bool "
+                         "frame would be read on another scale")
     if memory is not None:
         want = (cfg.guidance.db_capacity, *cfg.vae.latent_shape)
-        if tuple(memory.database.shape[-4:]) != want:
-            raise ValueError(f"memory.database must have shape (..., {want}), got {memory.database.shape}; "
+        if tuple(memory.database.shape[-4:]) != want or tuple(memory.valid.shape[-1:]) != want[:1]:
+            raise ValueError(f"memory.database must have shape (..., {want}) (GuidanceConfig.db_capacity="
+                             f"{cfg.guidance.db_capacity}), got {tuple(memory.database.shape)}; "
                              "build it with init_memory(params, cfg) for this config")
