@@ -101,15 +101,38 @@ def param_templates(cfg: Preset, strategy: str | None = None) -> GuidanceParams:
     return jax.eval_shape(functools.partial(_init_params, cfg, need=_needs(strategy)), jax.random.key(0))
 
 
+def _vae_scale(manifest: dict, path) -> float:
+    """The trained VAE's latent scale from its manifest: a number > 0 (a missing or zero one
+    would silently scale the latents by 1.0 instead of the trained value)."""
+    from vanderer_jax.train.checkpoint import manifest_path
+
+    top = manifest.get("scale_factor")
+    inner = (manifest.get("config") or {}).get("scale_factor") if isinstance(manifest.get("config"), dict) else None
+    if top is not None and inner is not None and top != inner:
+        raise ValueError(f"the manifest {manifest_path(path)} of the VAE weights records two scale_factors: "
+                         f"{top!r} and config.scale_factor {inner!r}")
+    scale = top if top is not None else inner
+    ok = isinstance(scale, (int, float)) and not isinstance(scale, bool) and np.isfinite(scale) and scale > 0
+    if not ok:
+        raise ValueError(f"the manifest {manifest_path(path)} of the VAE weights records no usable scale_factor "
+                         f"(got {scale!r}); it must be a number > 0 (the trained VAE's latent scale)")
+    return float(scale)
+
+
 def load_params(cfg: Preset, strategy: str, town: str | None = None,
-                weights_dir: str | None = None) -> tuple[GuidanceParams, Preset, dict]:
+                weights_dir: str | None = None, require_hash: bool = True) -> tuple[GuidanceParams, Preset, dict]:
     """Shipped (or `weights_dir`) weights for `strategy` in `town`.
 
     Returns (params, cfg with the VAE scale factor of the trained VAE, manifests). Raises
-    FileNotFoundError naming the file when one is missing.
+    FileNotFoundError naming the file when one is missing, ValueError for an unknown town or a
+    file that does not fit (`weights.load_weights`), and for a VAE whose manifest has no
+    scale_factor > 0; the VAE's config is compared with the manifest's like the other nets'.
     """
     from vanderer_jax import weights as W
 
+    if strategy not in NEEDS:
+        raise ValueError(f"unknown strategy {strategy!r}; choose one of {sorted(NEEDS)}")
+    W.check_town(town)
     templates = param_templates(cfg, strategy)
     if strategy == "rnd":  # DP-RND's target and initial predictor are random by design: real values
         target, predictor = rnd_net.init_rnd(jax.random.split(jax.random.key(0), 6)[4], cfg.vae.latent_shape)
@@ -118,15 +141,16 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
 
     def get(name, template, expected, per_town):
         params, manifest = W.load_weights(name, template, town=town if per_town else None,
-                                          expected_config=expected, weights_dir=weights_dir)
+                                          expected_config=expected, weights_dir=weights_dir,
+                                          require_hash=require_hash)
         manifests[name] = manifest
         return params
 
-    vae = get("vae", templates.vae, None, False)
-    m = manifests["vae"]
-    scale = m.get("scale_factor") or (m.get("config") or {}).get("scale_factor")
-    if scale:
-        cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, scale_factor=float(scale)))
+    # the VAE's scale comes from its manifest; the rest of its config must match the preset's
+    vae_path = W.weights_path("vae", None, weights_dir)
+    scale = _vae_scale(W.read_manifest(vae_path, require_hash), vae_path)
+    cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, scale_factor=scale))
+    vae = get("vae", templates.vae, cfg.vae, False)
     need = NEEDS[strategy]
     out = templates._replace(vae=vae)
     if "policy" in need:
