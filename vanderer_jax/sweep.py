@@ -23,6 +23,11 @@ padded, the town index an argument of reset), each environment carrying its town
 weights (the per-town policy fine-tunes) are stacked and each environment picks its town's. Towns
 whose configs differ in anything but `env.town` stay separate groups. Off by default: results
 agree with per-town groups to float tolerance, not bit for bit (different batch shapes).
+
+Faults (docs/failures.md): an unreadable result file counts as not done (one line, rerun); temp
+files of writes killed mid-write are removed from the runs folder; a folder that cannot be
+written raises `SweepWriteError` naming it (before running, or at the failing write, keeping the
+runs written); `num_calls` must be an int >= 1. Each run's metrics carry FAULT_COUNTS.
 """
 
 from __future__ import annotations
@@ -38,8 +43,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from vanderer_jax import distributed, explore, pretrained
-from vanderer_jax.atomic import atomic_write_bytes, atomic_write_json
+from vanderer_jax.atomic import TMP_SUFFIX, atomic_write_bytes, atomic_write_json, clean_stale_temps
 from vanderer_jax.config import Preset, cost_spec, parse_cost_spec
+
+# counts a run's metrics carry beside the env's (written as ints): calls whose frame latent was
+# not finite (kept out of the context and database), calls at which any non-finite value was seen
+# and kept out (StepInfo.nonfinite), and calls whose plan the env found non-finite (it braked)
+FAULT_COUNTS = ("nonfinite_frames", "nonfinite_calls", "bad_action")
+
+
+class SweepWriteError(OSError):
+    """The runs folder cannot be written (full disk, read-only, permissions): the message names it."""
 
 
 class RunSpec(NamedTuple):
@@ -87,6 +101,57 @@ def decisions_npz(trace, i: int) -> bytes:
     return buf.getvalue()
 
 
+def read_result(path: str, log=None) -> dict | None:
+    """A run's result JSON, or None (with one line to `log`, default print, naming the file) when
+    it cannot be read: truncated, empty, not JSON or not a JSON object. Such a run counts as not done."""
+    log = print if log is None else log
+    try:
+        with open(path) as f:
+            res = json.load(f)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+        log(f"sweep: {path} is unreadable ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+            "treating the run as not done")
+        return None
+    if not isinstance(res, dict):
+        log(f"sweep: {path} holds a JSON {type(res).__name__}, not a run's result; treating the run as not done")
+        return None
+    return res
+
+
+class _CountBadActions:
+    """The env with a running count of its per-call `bad_action` flag (non-finite waypoints: the
+    car braked) in `info["bad_actions"]`; everything else delegated."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def reset(self, rng, *a, **k):
+        s = self._env.reset(rng, *a, **k)
+        return s.replace(info={**s.info, "bad_actions": jnp.zeros((), jnp.int32)})
+
+    def step(self, state, action):
+        s = self._env.step(state, action)
+        bad = s.info.get("bad_action", jnp.zeros((), bool))
+        return s.replace(info={**s.info, "bad_actions": state.info["bad_actions"] + bad.astype(jnp.int32)})
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def _episode(params, cfg: Preset, env, key, num_calls: int, reset_key):
+    """One run -> (metrics with FAULT_COUNTS, trace)."""
+    state, memory, trace = explore.run_episode(params, cfg, _CountBadActions(env), key, num_calls,
+                                               reset_key=reset_key)
+    zero = jnp.zeros((), jnp.int32)
+    frames = memory.nonfinite_frames if memory.nonfinite_frames is not None else zero
+    metrics = {**state.metrics, "nonfinite_frames": frames,
+               "nonfinite_calls": jnp.sum(trace.nonfinite).astype(jnp.int32),
+               "bad_action": state.info["bad_actions"]}
+    return metrics, trace
+
+
 def seed_keys(seed: int):
     """(reset key, policy key) of a seed: the reset key fixes the start pose for every method."""
     base = jax.random.key(seed)
@@ -95,8 +160,7 @@ def seed_keys(seed: int):
 
 def _episode_fn(cfg: Preset, env, num_calls: int):
     def one(params, reset_key, key):
-        state, _, trace = explore.run_episode(params, cfg, env, key, num_calls, reset_key=reset_key)
-        return state.metrics, trace
+        return _episode(params, cfg, env, key, num_calls, reset_key)
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
@@ -141,9 +205,8 @@ def _sharded_episode_fn(cfg: Preset, env, num_calls: int, mesh, multi_town: bool
         if stacked_params:  # per-town weights, stacked over the env's towns
             params = jax.tree.map(lambda x: x[town], params)
         e = _TownEnv(env, town) if multi_town else env
-        state, _, trace = explore.run_episode(params, cfg, e, jax.random.wrap_key_data(key_data),
-                                              num_calls, reset_key=jax.random.wrap_key_data(reset_data))
-        return state.metrics, trace
+        return _episode(params, cfg, e, jax.random.wrap_key_data(key_data), num_calls,
+                        jax.random.wrap_key_data(reset_data))
 
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)), in_shardings=(rep, bat, bat, bat),
                    out_shardings=bat)
@@ -246,21 +309,46 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | N
 
 
 def pending(specs: Iterable[RunSpec], out_dir: str, force: bool, current=None,
-            num_calls: int | None = None, log=print) -> list[RunSpec]:
-    """The specs to run: all with `force`, else those without a result file, and (when
-    `current(spec) -> (config_dict, weights_hashes)` is given) those whose file is stale."""
+            num_calls: int | None = None, log=print, clean_before: float | None = None) -> list[RunSpec]:
+    """The specs to run: all with `force`, else those without a readable result file (a
+    truncated, empty or non-JSON one is reported in one line and rerun), and (when
+    `current(spec) -> (config_dict, weights_hashes)` is given) those whose file is stale.
+
+    First removes the temp files of atomic writes killed mid-write from `out_dir` (those older
+    than `clean_before`, a time.time(); None = now; `atomic.clean_stale_temps`)."""
+    removed = clean_stale_temps(out_dir, clean_before)
+    if removed:
+        log(f"sweep: removed {len(removed)} stale temp file(s) of interrupted writes in {out_dir}: "
+            + ", ".join(os.path.basename(p) for p in removed[:3]) + (" ..." if len(removed) > 3 else ""))
     todo = []
     for s in specs:
         path = result_path(out_dir, s)
         if force or not os.path.exists(path):
             todo.append(s)
+            continue
+        res = read_result(path, log)
+        if res is None:
+            todo.append(s)
         elif current is not None:
-            with open(path) as f:
-                why = stale_reason(json.load(f), *current(s), num_calls)
+            why = stale_reason(res, *current(s), num_calls)
             if why:
                 log(f"sweep: {s.run_id} is stale ({why}); rerunning it")
                 todo.append(s)
     return todo
+
+
+def _check_writable(out_dir: str) -> None:
+    """SweepWriteError naming `out_dir` unless a file can be created in it (before any run)."""
+    import tempfile
+
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".write_check.", suffix=TMP_SUFFIX, dir=out_dir)
+        os.close(fd)
+        os.remove(tmp)
+    except OSError as e:
+        raise SweepWriteError(e.errno, f"sweep: cannot write to the runs folder {out_dir} "
+                                       f"({e.strerror or e}); nothing was run") from None
 
 
 def _same_params(a, b) -> bool:
@@ -296,6 +384,9 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
     from vanderer_jax.explore_cli import git_commit
     from vanderer_jax.machine import machine_name
 
+    if not isinstance(num_calls, (int, np.integer)) or isinstance(num_calls, bool) or num_calls < 1:
+        raise ValueError(f"run_sweep: num_calls must be an int >= 1 (policy calls per run), got {num_calls!r}")
+    start = time.time()
     distributed.maybe_initialize(distributed_init)
     make_env = make_env or default_make_env
     mesh = distributed.make_mesh(devices)
@@ -327,7 +418,10 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
         return config_dict(cfg), hashes
 
     todo = pending(specs, out_dir, force, current=current, num_calls=num_calls,
-                   log=print if writer else (lambda *_: None))
+                   log=print if writer else (lambda *_: None), clean_before=start)
+    if writer and todo:
+        _check_writable(out_dir)
+    written = 0
     bar = tqdm(total=len(todo), disable=not progress or not writer, desc="sweep", unit="run")
 
     # batches: (method, cost, [towns], [per-town cfg], [per-town params], [per-town hashes], [specs])
@@ -362,7 +456,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
         metrics, trace, wall = out["metrics"], out["trace"], out["wall_s"]
         for i, spec in enumerate(group):
             cfg, _, hashes = sets[spec.town]
-            m = {k: float(v[i]) for k, v in metrics.items()}
+            m = {k: (int(v[i]) if k in FAULT_COUNTS else float(v[i])) for k, v in metrics.items()}
             res = {
                 "run_id": spec.run_id, "method": method, "town": spec.town, "seed": spec.seed,
                 "cost": cost_spec(cfg.guidance), "policy_calls": num_calls, "metrics": m,
@@ -386,16 +480,24 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                 }
             done[spec.run_id] = res
             if writer:  # one process writes in a multi-process job
-                if keep_trace:  # first, so that a result file never lacks its decisions
-                    atomic_write_bytes(decisions_path(out_dir, spec), decisions_npz(trace, i))
-                # compact: a run's trace is ~6k numbers; one per line tripled the files' size
-                atomic_write_json(result_path(out_dir, spec), res, indent=None, sort_keys=False)
+                try:
+                    if keep_trace:  # first, so that a result file never lacks its decisions
+                        atomic_write_bytes(decisions_path(out_dir, spec), decisions_npz(trace, i))
+                    # compact: a run's trace is ~6k numbers; one per line tripled the files' size
+                    atomic_write_json(result_path(out_dir, spec), res, indent=None, sort_keys=False)
+                except OSError as e:  # full disk, read-only folder: say where, keep what is written
+                    bar.close()
+                    raise SweepWriteError(e.errno, f"sweep: cannot write {spec.run_id} to the runs folder "
+                                                   f"{out_dir} ({e.strerror or e}); the {written} run(s) "
+                                                   "written before are kept, rerun to do the rest") from None
+                written += 1
             bar.update(1)
     bar.close()
     out_list = []
     for s in specs:  # as written (JSON types); a non-writing process returns its own copies
-        if os.path.exists(result_path(out_dir, s)):
-            out_list.append(json.load(open(result_path(out_dir, s))))
+        res = read_result(result_path(out_dir, s), log=print if writer else (lambda *_: None))
+        if res is not None:
+            out_list.append(res)
         elif s.run_id in done:
             out_list.append(done[s.run_id])
     return out_list
