@@ -133,18 +133,17 @@ def sweep(args, methods: list[tuple[str, str | None]]):
     towns = args.towns.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = get_preset(args.preset)
+    if args.calls is not None and args.calls < 1:  # 0 must not silently mean "the default"
+        raise SystemExit(f"--calls must be >= 1 (policy calls per run), got {args.calls}")
     results = []
     if getattr(args, "report_only", False):
-        import json
-
-        from vanderer_jax.sweep import result_path
+        from vanderer_jax.sweep import read_result, result_path
         for m, c in methods:
             for t in towns:
                 for s in seeds:
-                    path = result_path(runs_dir(args), RunSpec(m, t, s, c))
-                    if os.path.exists(path):
-                        with open(path) as f:
-                            results.append(json.load(f))
+                    res = read_result(result_path(runs_dir(args), RunSpec(m, t, s, c)))  # None: missing/unreadable
+                    if res is not None:
+                        results.append(res)
         return results
     if getattr(args, "group_towns", False):
         if not args.calls:
