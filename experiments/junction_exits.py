@@ -21,7 +21,15 @@ state offers (share of left exits among the exits present, etc.), and the same f
 If both samplers over the same net are biased alike, the bias is in the net (training, context or
 data), not in the sampling.
 
+`--closed-loop CALLS`: instead of one-shot samples, the car is placed at the oldest context pose
+(3 calls, ~13.5 m, behind the approach state) and the policy drives it for CALLS calls, replanning
+every call as in a run (NoMaD*: our DP with DDIM, one sample per call; NoMaD: its own sampler,
+first of `nomad_samples`); the exit is the one the car's final position lies in. Where the
+one-shot shares are balanced and the closed-loop ones are not, the bias comes from replanning
+through the junction, not from the net's distribution at the approach.
+
     python experiments/junction_exits.py --states-per-town 50 --samples 32
+    python experiments/junction_exits.py --states-per-town 50 --closed-loop 10
 """
 
 from __future__ import annotations
@@ -58,6 +66,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     p.add_argument("--tag", default="", help="suffix of the output files (e.g. the weights' name)")
+    p.add_argument("--closed-loop", type=int, default=0, metavar="CALLS",
+                   help="drive CALLS policy calls from 3 calls before each state instead of sampling once")
     p.add_argument("--out", default=os.path.join(HERE, "results", "junction_exits"))
     return p.parse_args(argv)
 
@@ -120,6 +130,74 @@ def build(cfg, env):
     return jax.jit(sample, static_argnums=(4,))
 
 
+DRIVERS = ("random", "nomad")
+LABEL.update({"random": "NoMaD* closed loop (our DP, DDIM)", "nomad_cl": "NoMaD closed loop"})
+
+
+def build_drive(cfg_by, env, calls: int):
+    """{strategy: jit(vmap over states)(params, town_index, start poses (B, 3), keys (B,)) -> the
+    car's final (B, 2) position and (B, calls, 3) poses} for NoMaD* and NoMaD."""
+    import jax
+
+    from vanderer_jax import guidance
+
+    fns = {}
+    for strategy, cfg in cfg_by.items():
+        def one(params, town_index, pose, key, cfg=cfg):
+            state = env.reset_at(pose, town_index)
+            memory = guidance.init_memory(params, cfg)
+
+            def call(carry, k):
+                state, memory = carry
+                wp, memory, _ = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k)
+                state = env.step(state, wp)
+                return (state, memory), state.info["pose"]
+
+            _, poses = jax.lax.scan(call, (state, memory), jax.random.split(key, calls))
+            return poses
+
+        fns[strategy] = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+    return fns
+
+
+def closed_loop(args, town_names, states, base):
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from vanderer_jax import pretrained
+    from vanderer_jax.env import make_env
+
+    env = make_env(tuple(town_names), base.env)
+    cfg_by, fns, rows = {}, None, []
+    for ti, town in enumerate(tqdm(town_names, desc="closed loop", unit="town")):
+        params = {}
+        for strategy in DRIVERS:
+            params[strategy], cfg_by[strategy], _ = pretrained.load_params(
+                base.replace(guidance={"strategy": strategy}), strategy, town=town, weights_dir=args.weights)
+        if fns is None:
+            fns = build_drive(cfg_by, env, args.closed_loop)
+        sts = states[town]
+        starts = jnp.asarray(np.stack([st.context[0] for st in sts]))
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), ti), len(sts))
+        out = {s: np.asarray(fns[s](params[s], ti, starts, keys)) for s in DRIVERS}
+        for si, st in enumerate(sts):
+            cls = [exit_class(st, e) for e in range(len(st.exit_nodes))]
+            row = {"town": town, "lane": st.lane, "node": st.node, "exit_classes": cls,
+                   "offered": {c: cls.count(c) / len(cls) for c in CLASSES}}
+            for s in DRIVERS:
+                lab = J.classify_exit(st, out[s][si, -1, :2])
+                key = "random" if s == "random" else "nomad_cl"
+                row[key] = {c: float(lab >= 0 and cls[lab] == c) for c in CLASSES}
+                row[key]["unclassified"] = float(lab < 0)
+                row[key + "_final_pose"] = out[s][si, -1].round(2).tolist()
+            ex = expert_exits(st, args.routes, args.seed)
+            row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
+            row["expert"]["unclassified"] = 0.0
+            rows.append(row)
+    return rows
+
+
 def shares(rows, key):
     """Pooled shares of plans per class (over classified plans) and of unclassified plans, and the
     share each class has among the exits the states offer (the uniform-choice reference)."""
@@ -138,6 +216,8 @@ def shares(rows, key):
 
 
 def markdown(rows, towns, args, info) -> str:
+    if args.closed_loop:
+        return markdown_closed_loop(rows, towns, args, info)
     lines = [f"# Junction exits of the policies ({args.preset} preset{', ' + args.tag if args.tag else ''})", "",
              f"{info['states']} junction approaches ({args.states_per_town} per town, 15-30 m before the junction, "
              f"seed {args.seed}), {args.samples} plans per state and sampler; a plan's exit is the one its final "
@@ -160,6 +240,27 @@ def markdown(rows, towns, args, info) -> str:
     return "\n".join(lines)
 
 
+def markdown_closed_loop(rows, towns, args, info) -> str:
+    lines = [f"# Junction exits taken in closed loop ({args.preset} preset{', ' + args.tag if args.tag else ''})", "",
+             f"{info['states']} junction approaches ({args.states_per_town} per town, seed {args.seed}); the car starts "
+             f"3 calls before each and its policy drives {args.closed_loop} calls, replanning every call; the exit is "
+             f"the one its final position lies in (shares over the runs that left the junction; 'unclassified': "
+             f"still in it, or back the way it came). Expert: the data collector's route rule ({args.routes} "
+             f"routes per state).", "",
+             "| town | who | left | straight | right | unclassified |", "|---|---|---|---|---|---|"]
+    for t in list(towns) + ["pooled"]:
+        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
+        if not rs:
+            continue
+        for key in ("random", "nomad_cl", "expert"):
+            sh, un, off = shares(rs, key)
+            lines.append(f"| {t} | {LABEL[key]} | {sh['left']:.2f} | {sh['straight']:.2f} | {sh['right']:.2f} "
+                         f"| {un:.2f} |")
+        lines.append(f"| {t} | offered | {off['left']:.2f} | {off['straight']:.2f} | {off['right']:.2f} | |")
+    lines += ["", f"Wall time {info['seconds']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     args = parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -171,14 +272,18 @@ def main(argv=None):
     from vanderer_jax.config import get_preset
     from vanderer_jax.env import make_env
 
-    if args.states_per_town < 1 or args.samples < 1 or args.routes < 1:
-        raise SystemExit("--states-per-town, --samples and --routes must be >= 1")
+    if args.states_per_town < 1 or args.samples < 1 or args.routes < 1 or args.closed_loop < 0:
+        raise SystemExit("--states-per-town, --samples and --routes must be >= 1, --closed-loop >= 0")
     enable_compilation_cache()
     t0 = time.time()
     town_names = [t for t in args.towns.split(",") if t]
     base = get_preset(args.preset)
     env = make_env(tuple(town_names), base.env)
     states = {t: J.approach_states(t, args.states_per_town, args.seed) for t in town_names}
+    if args.closed_loop:
+        rows = closed_loop(args, town_names, states, base)
+        info = {"states": len(rows), "seconds": time.time() - t0}
+        return write(args, rows, town_names, info, "_closed_loop")
     fn, rows, compile_s = None, [], 0.0
     bar = tqdm(total=sum(len(v) for v in states.values()), desc="junction exits", unit="state")
     for ti, town in enumerate(town_names):
@@ -208,7 +313,11 @@ def main(argv=None):
             bar.update(1)
     bar.close()
     info = {"states": len(rows), "seconds": time.time() - t0, "compile_seconds": compile_s}
-    stem = f"{args.out}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
+    return write(args, rows, town_names, info, "")
+
+
+def write(args, rows, town_names, info, suffix):
+    stem = f"{args.out}{suffix}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
     os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
     with open(stem + ".json", "w") as f:
         json.dump({"args": vars(args), "info": info, "states": rows}, f, indent=1)
