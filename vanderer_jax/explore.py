@@ -46,6 +46,8 @@ class EpisodeTrace(NamedTuple):
     area_m2: jax.Array  # (calls,) explored area after each call
     path_length_m: jax.Array  # (calls,)
     executed_novelty: jax.Array  # (calls,) the executed plan's score (nan unless scored)
+    nonfinite_frame: jax.Array  # (calls,) the camera frame's latent was not finite (kept out)
+    bad_action: jax.Array  # (calls,) the env got non-finite waypoints (the car braked)
     start_pose: jax.Array  # (3,) pose at reset
 
 
@@ -71,7 +73,9 @@ def _pose(state):
 def _record(state, wp, info):
     return (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty, info.chosen,
             info.guided, info.nonfinite, state.info["in_collision"], state.metrics["area_m2"],
-            state.metrics["path_length_m"], info.executed_novelty)
+            state.metrics["path_length_m"], info.executed_novelty,
+            jnp.asarray(False) if info.nonfinite_frame is None else info.nonfinite_frame,
+            state.info["bad_action"])
 
 
 def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
@@ -273,5 +277,7 @@ def summarize(state, trace: EpisodeTrace) -> dict[str, Any]:
         "policy_calls": int(m["policy_calls"]),
         "guided_fraction": float(jnp.mean(trace.guided.astype(jnp.float32))),
         "nonfinite_calls": int(jnp.sum(trace.nonfinite)),
+        "nonfinite_frames": int(jnp.sum(trace.nonfinite_frame)),
+        "bad_action": int(jnp.sum(trace.bad_action)),
     }
     return out

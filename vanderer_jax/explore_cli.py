@@ -1,7 +1,7 @@
 """`vanderer explore`: run one exploration with the shipped weights and write a run folder.
 
 Writes metrics.json (area_m2, path_length_m, apl_m, pf_percent, collisions, policy_calls,
-nonfinite_calls, seconds per call, `partial`, `calls_done`, and the full preset under `config`),
+nonfinite_calls, nonfinite_frames, bad_action, seconds per call, `partial`, `calls_done`, and the full preset under `config`),
 trajectory.npz (positions at every simulation step), decisions.npz (per call: the candidates, their
 scores, the executed plan), map.png (top-down map: red path, green start star, blue end star),
 progress.json (`calls_done` of `calls`, rewritten at most once a second while the run goes on)
@@ -361,7 +361,7 @@ def write_run(args, cfg, info, state, trace, timing, video, wall, done, partial)
     from vanderer_jax.sweep import decisions_npz
 
     metrics = explore.summarize(state, trace)
-    for k in ("collisions", "policy_calls", "nonfinite_calls"):  # counts: ints in the JSON
+    for k in ("collisions", "policy_calls", "nonfinite_calls", "nonfinite_frames", "bad_action"):  # counts: ints in the JSON
         metrics[k] = _int_or_none(metrics.get(k))
     metrics.update(timing)
     metrics.update({"partial": bool(partial), "calls_done": int(done), **info, "wall_s": wall, **_provenance(cfg)})
