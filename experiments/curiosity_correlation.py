@@ -15,6 +15,13 @@ visited before that call. Three Spearman correlations per town, pooled over seed
 
 The raw arrays go to results/curiosity_correlation_<preset>/<town>_s<seed>.npz, so other
 statistics need no rerun.
+
+`--from-runs DIR` computes the last two from a sweep's finished VANDERER runs instead (their
+`decisions.npz`: candidates' end points and scores, poses; the JSON's positions), with no rerun;
+the executed plan's own score is there only if the sweep ran with `score_executed`.
+
+    python experiments/curiosity_correlation.py --calls 100 --seeds 0 --tag _ddim_100
+    python experiments/curiosity_correlation.py --from-runs experiments/results/runs_cpu_300_ddim --tag _ddim_300
 """
 
 import os
@@ -50,10 +57,64 @@ def geometric_novelty(trace, start_pose, plans=None):
     return np.stack(g)
 
 
+def from_runs(args):
+    """Pooled and within-call correlations from a sweep folder's VANDERER runs (no rerun)."""
+    import glob
+    import json
+    from types import SimpleNamespace
+
+    lines = [f"Spearman rho of VCM novelty vs geometric novelty, from the finished runs in "
+             f"`{os.path.relpath(args.from_runs, os.path.dirname(os.path.abspath(__file__)))}` (pairs in brackets)", "",
+             "| town | runs | executed plan | all candidates, pooled | within a call (mean) |", "|---|---|---|---|---|"]
+    for town in args.towns.split(","):
+        execd, pooled, within, runs = ([], []), ([], []), [], 0
+        for f in sorted(glob.glob(os.path.join(args.from_runs, f"vanderer_{town}_s*.json"))):
+            dec_path = f[:-len(".json")] + ".decisions.npz"
+            if not os.path.exists(dec_path):
+                continue
+            with open(f) as fh:
+                res = json.load(fh)
+            d = np.load(dec_path)
+            calls = len(d["poses"])
+            trace = SimpleNamespace(positions=np.asarray(res["trace"]["positions"]).reshape(calls, -1, 2),
+                                    poses=d["poses"])
+            start = np.asarray(res["trace"]["start_pose"])
+            g = geometric_novelty(trace, start, d["cand_end"].astype(np.float64)[:, :, None])
+            n = d["scores"].astype(np.float64)
+            ok = np.isfinite(n)
+            pooled[0].append(n[ok])
+            pooled[1].append(g[ok])
+            n_exec = d["executed_score"].astype(np.float64)
+            ex = d["guided"] & np.isfinite(n_exec)
+            if ex.any():
+                g_exec = geometric_novelty(trace, start, d["executed"].astype(np.float64)[:, None])[:, 0]
+                execd[0].append(n_exec[ex])
+                execd[1].append(g_exec[ex])
+            for i in range(calls):
+                if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0:
+                    within.append(spearman(n[i][ok[i]], g[i][ok[i]]))
+            runs += 1
+        if not runs:
+            continue
+        cells = []
+        for a, b in (execd, pooled):
+            a = np.concatenate(a) if a else np.zeros(0)
+            b = np.concatenate(b) if b else np.zeros(0)
+            cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "not scored")
+        cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
+        lines.append(f"| {town} | {runs} | " + " | ".join(cells) + " |")
+    write_text(result_file(args, "curiosity_correlation", "md"), "\n".join(lines) + "\n")
+
+
 if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--cost", default=None)
+    p.add_argument("--from-runs", default=None, metavar="DIR",
+                   help="compute from a sweep folder's finished VANDERER runs (no rerun)")
     args = p.parse_args()
+    if args.from_runs:
+        from_runs(args)
+        raise SystemExit(0)
     from vanderer_jax import explore, pretrained
     from vanderer_jax.config import get_preset
     from vanderer_jax.env import make_env
