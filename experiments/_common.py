@@ -105,15 +105,15 @@ def unpack_runs(folder: str) -> int:
 
 
 def pack_runs(folder: str) -> str:
-    """Write every JSON of `folder` into `<folder>.txz` (sorted, fixed mtimes, so an unchanged
-    folder packs to the same bytes); atomic. Run `python experiments/pack_runs.py FOLDER` after a
+    """Write every run JSON of `folder`, and its `.decisions.npz`, into `<folder>.txz` (sorted,
+    fixed mtimes, so an unchanged folder packs to the same bytes); atomic. Run `python experiments/pack_runs.py FOLDER` after a
     sweep adds runs that should ship."""
     import io
     import tarfile
 
     parent, name = os.path.split(os.path.normpath(folder))
-    files = sorted(f for f in os.listdir(folder) if f.endswith(".json"))
-    if not files:
+    files = sorted(f for f in os.listdir(folder) if f.endswith(".json") or f.endswith(".decisions.npz"))
+    if not any(f.endswith(".json") for f in files):
         raise SystemExit(f"no run JSONs in {folder}")
     archive = runs_archive(folder)
     tmp = archive + ".tmp"

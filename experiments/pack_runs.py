@@ -1,4 +1,4 @@
-"""Pack a runs folder's JSONs into the archive that ships beside it: FOLDER -> FOLDER.txz.
+"""Pack a runs folder's JSONs (and decisions.npz files) into the archive that ships beside it: FOLDER -> FOLDER.txz.
 
     python experiments/pack_runs.py experiments/results/runs_cpu_300
 

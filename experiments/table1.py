@@ -33,25 +33,27 @@ def table(results, methods, towns):
 
 
 def paired_table(results, methods, towns, ref=("random", None)):
-    """Area of each row minus the reference row's (NoMaD*) in the SAME (town, seed): the runs
-    share start poses, so the pairing removes most of the between-start variance that the
-    per-town std above carries. Mean and standard error over the pairs, and wins."""
-    refs = {(t, r["seed"]): r["metrics"]["area_m2"] for t in towns for r in group(results, *ref, t)}
+    """Area and APL of each row minus the reference row's (NoMaD*) in the SAME (town, seed): the
+    runs share start poses, so the pairing removes most of the between-start variance that the
+    per-town std above carries. Mean and standard error over the pairs, and wins (area)."""
+    refs = {(t, r["seed"]): r["metrics"] for t in towns for r in group(results, *ref, t)}
     lines = [f"Paired against {label(*ref)} (same town and start pose):", "",
-             "| Method | pairs | mean area difference (m^2) | s.e. | relative | wins |", "|---|---|---|---|---|---|"]
-    base = np.mean(list(refs.values())) if refs else float("nan")
+             "| Method | pairs | mean area difference (m^2) | s.e. | relative | wins | mean APL difference (m) | s.e. |",
+             "|---|---|---|---|---|---|---|---|"]
+    base = np.mean([m["area_m2"] for m in refs.values()]) if refs else float("nan")
     for m, c in methods:
         if (m, c) == ref:
             continue
-        d = [r["metrics"]["area_m2"] - refs[(t, r["seed"])] for t in towns for r in group(results, m, c, t)
-             if (t, r["seed"]) in refs]
-        if not d:
-            lines.append(f"| {label(m, c)} | 0 | not run | | | |")
+        pairs = [(r["metrics"], refs[(t, r["seed"])]) for t in towns for r in group(results, m, c, t)
+                 if (t, r["seed"]) in refs]
+        if not pairs:
+            lines.append(f"| {label(m, c)} | 0 | not run | | | | | |")
             continue
-        d = np.asarray(d)
-        se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
-        lines.append(f"| {label(m, c)} | {len(d)} | {d.mean():+.0f} | {se:.0f} | {100 * d.mean() / base:+.1f} % "
-                     f"| {int((d > 0).sum())}/{len(d)} |")
+        d = np.asarray([a["area_m2"] - b["area_m2"] for a, b in pairs])
+        a = np.asarray([x["apl_m"] - y["apl_m"] for x, y in pairs])
+        se = (lambda v: v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan"))
+        lines.append(f"| {label(m, c)} | {len(d)} | {d.mean():+.0f} | {se(d):.0f} | {100 * d.mean() / base:+.1f} % "
+                     f"| {int((d > 0).sum())}/{len(d)} | {a.mean():+.2f} | {se(a):.2f} |")
     return "\n".join(lines) + "\n"
 
 

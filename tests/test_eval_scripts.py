@@ -110,17 +110,18 @@ def test_table1_paired_table_against_numpy():
 
     rng = np.random.default_rng(0)
     towns = ("town01", "town02")
-    res, ref_area, van_area = [], {}, {}
+    res, ref_area, van_area, ref_apl, van_apl = [], {}, {}, {}, {}
     for t in towns:
         for seed in range(3):
             ref_area[(t, seed)] = float(rng.uniform(1000, 2000))
             van_area[(t, seed)] = float(rng.uniform(1000, 2000))
-            for m, area in (("random", ref_area), ("vanderer", van_area)):
+            ref_apl[(t, seed)], van_apl[(t, seed)] = float(rng.uniform(2, 4)), float(rng.uniform(2, 4))
+            for m, area, apl in (("random", ref_area, ref_apl), ("vanderer", van_area, van_apl)):
                 res.append({"run_id": RunSpec(m, t, seed, None).run_id, "seed": seed,
-                            "metrics": {"area_m2": area[(t, seed)]}})
+                            "metrics": {"area_m2": area[(t, seed)], "apl_m": apl[(t, seed)]}})
     # an extra vanderer run with no reference partner must be left out
     res.append({"run_id": RunSpec("vanderer", "town01", 7, None).run_id, "seed": 7,
-                "metrics": {"area_m2": 5000.0}})
+                "metrics": {"area_m2": 5000.0, "apl_m": 9.0}})
     out = table1.paired_table(res, [("random", None), ("vanderer", None), ("rnd", None)], towns)
     d = np.array([van_area[k] - ref_area[k] for k in ref_area])
     row = next(line for line in out.splitlines() if line.startswith("| VANDERER |"))
@@ -129,6 +130,8 @@ def test_table1_paired_table_against_numpy():
     assert cells[2] == f"{d.mean():+.0f}"
     assert cells[3] == f"{d.std(ddof=1) / np.sqrt(6):.0f}"
     assert cells[5] == f"{int((d > 0).sum())}/6"
+    a = np.array([van_apl[k] - ref_apl[k] for k in ref_apl])
+    assert cells[6] == f"{a.mean():+.2f}" and cells[7] == f"{a.std(ddof=1) / np.sqrt(6):.2f}"
     assert "| DP-RND | 0 | not run |" in out
     assert "| NoMaD* |" not in out  # the reference row itself is not listed
 
