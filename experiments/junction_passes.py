@@ -97,6 +97,10 @@ def main(argv=None):
     p.add_argument("--methods", default="random,vanderer", help="run_id prefixes (method[_cost])")
     p.add_argument("--out", default=None, help="markdown path (default: <runs>/../junction_passes_<folder>.md)")
     args = p.parse_args(argv)
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _common import unpack_runs
+
+    unpack_runs(args.runs)  # a shipped folder's runs come packed as <folder>.txz
     lines = [f"# Junction exits taken in `{os.path.basename(os.path.normpath(args.runs))}`", "",
              "Passes through junctions with >= 3 roads, classified by the angle between the way in and the way "
              f"out (straight: < {STRAIGHT_DEG:.0f} deg, U-turn: > {UTURN_DEG:.0f} deg). 'offered': the share of each "
