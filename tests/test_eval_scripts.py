@@ -2,6 +2,7 @@
 with random nets (a synthetic held-out data folder stands in for collected expert drives, so no
 MJX drive has to compile); the study script's own smoke test is in test_curiosity_cost.py."""
 
+import io
 import json
 import os
 import sys
@@ -212,7 +213,8 @@ def test_runs_archive_round_trip_fills_only_missing_runs(tmp_path):
 
 
 def test_shipped_run_archives_hold_whole_runs():
-    """Every shipped archive unpacks to run JSONs that the sweep's reader understands."""
+    """Every shipped archive unpacks to run JSONs that the sweep's reader understands (and, where
+    it ships them, decisions.npz files that numpy reads)."""
     import tarfile
 
     import _common
@@ -222,8 +224,11 @@ def test_shipped_run_archives_hold_whole_runs():
     assert "runs_cpu.txz" in archives and "runs_cpu_300.txz" in archives
     for a in archives:
         with tarfile.open(os.path.join(results, a), "r:xz") as tar:
-            members = [m for m in tar.getmembers() if m.isfile()]
+            members = [m for m in tar.getmembers() if m.isfile() and m.name.endswith(".json")]
             assert len(members) >= 15
+            for m in [m for m in tar.getmembers() if m.name.endswith(".decisions.npz")][:3]:
+                with np.load(io.BytesIO(tar.extractfile(m).read())) as d:
+                    assert {"cand_end", "scores", "executed", "poses"} <= set(d.files)
             for m in members[:: max(1, len(members) // 10)]:
                 run = json.loads(tar.extractfile(m).read())
                 assert {"method", "town", "seed", "metrics", "config"} <= set(run)
