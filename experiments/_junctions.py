@@ -186,6 +186,19 @@ def exit_lane_poses(state: ApproachState, exit_index: int, n: int = 8, spacing: 
     return np.stack([_pose_at(pl, min(start + k * spacing, length - 0.5)) for k in range(n)])
 
 
+def write_results(stem: str, payload: dict, text: str) -> None:
+    """`<stem>.json` (payload) and `<stem>.md` (text), and the text on stdout."""
+    import json
+
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".json", "w") as f:
+        json.dump(payload, f, indent=1)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
+    print(text)
+    print(f"wrote {stem}.json and {stem}.md")
+
+
 def _self_check() -> None:
     total = 0
     for name in towns.TOWN_NAMES:

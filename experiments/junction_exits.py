@@ -35,7 +35,6 @@ through the junction, not from the net's distribution at the approach.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -215,6 +214,21 @@ def shares(rows, key):
             {c: offered[c] / o for c in CLASSES})
 
 
+def share_table(rows, towns, keys) -> list[str]:
+    """Markdown rows: per town and pooled, each key's exit shares and the exits offered."""
+    lines = ["| town | who | left | straight | right | unclassified |", "|---|---|---|---|---|---|"]
+    for t in list(towns) + ["pooled"]:
+        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
+        if not rs:
+            continue
+        for key in keys:
+            sh, un, off = shares(rs, key)
+            lines.append(f"| {t} | {LABEL[key]} | {sh['left']:.2f} | {sh['straight']:.2f} | {sh['right']:.2f} "
+                         f"| {un:.2f} |")
+        lines.append(f"| {t} | offered | {off['left']:.2f} | {off['straight']:.2f} | {off['right']:.2f} | |")
+    return lines
+
+
 def markdown(rows, towns, args, info) -> str:
     if args.closed_loop:
         return markdown_closed_loop(rows, towns, args, info)
@@ -226,17 +240,8 @@ def markdown(rows, towns, args, info) -> str:
              f"= plans ending in the junction disc or back the way they came. Expert: the data collector's route "
              f"rule from the same lane ({args.routes} routes per state). 'offered': each class's share of the exits "
              f"the states have (a uniform choice).", "",
-             "| town | who | left | straight | right | unclassified |", "|---|---|---|---|---|---|"]
-    for t in list(towns) + ["pooled"]:
-        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
-        if not rs:
-            continue
-        for key in (*SAMPLERS, "expert"):
-            sh, un, off = shares(rs, key)
-            lines.append(f"| {t} | {LABEL[key]} | {sh['left']:.2f} | {sh['straight']:.2f} | {sh['right']:.2f} "
-                         f"| {un:.2f} |")
-        lines.append(f"| {t} | offered | {off['left']:.2f} | {off['straight']:.2f} | {off['right']:.2f} | |")
-    lines += ["", f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""]
+             *share_table(rows, towns, (*SAMPLERS, "expert")),
+             "", f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""]
     return "\n".join(lines)
 
 
@@ -247,17 +252,8 @@ def markdown_closed_loop(rows, towns, args, info) -> str:
              f"the one its final position lies in (shares over the runs that left the junction; 'unclassified': "
              f"still in it, or back the way it came). Expert: the data collector's route rule ({args.routes} "
              f"routes per state).", "",
-             "| town | who | left | straight | right | unclassified |", "|---|---|---|---|---|---|"]
-    for t in list(towns) + ["pooled"]:
-        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
-        if not rs:
-            continue
-        for key in ("random", "nomad_cl", "expert"):
-            sh, un, off = shares(rs, key)
-            lines.append(f"| {t} | {LABEL[key]} | {sh['left']:.2f} | {sh['straight']:.2f} | {sh['right']:.2f} "
-                         f"| {un:.2f} |")
-        lines.append(f"| {t} | offered | {off['left']:.2f} | {off['straight']:.2f} | {off['right']:.2f} | |")
-    lines += ["", f"Wall time {info['seconds']:.0f} s.", ""]
+             *share_table(rows, towns, ("random", "nomad_cl", "expert")),
+             "", f"Wall time {info['seconds']:.0f} s.", ""]
     return "\n".join(lines)
 
 
@@ -317,15 +313,8 @@ def main(argv=None):
 
 
 def write(args, rows, town_names, info, suffix):
-    stem = f"{args.out}{suffix}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
-    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
-    with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "info": info, "states": rows}, f, indent=1)
-    text = markdown(rows, town_names, args, info)
-    with open(stem + ".md", "w") as f:
-        f.write(text)
-    print(text)
-    print(f"wrote {stem}.json and {stem}.md")
+    J.write_results(f"{args.out}{suffix}_{args.preset}" + (f"_{args.tag}" if args.tag else ""),
+                    {"args": vars(args), "info": info, "states": rows}, markdown(rows, town_names, args, info))
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ Writes <out>_<preset>.json (per state and summary) and <out>_<preset>.md.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -225,15 +224,9 @@ def main(argv=None):
             "ddim_chain_diff": max(r["ddim_chain_diff"] for r in rows)}
     assert info["ddim_repeat_diff"] < 1e-4 and info["ddim_chain_diff"] < 1e-4, \
         f"DDIM is not a function of x_T alone: {info}"
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    stem = f"{args.out}_{args.preset}"
-    with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "candidates": n, "info": info, "summary": summary, "states": rows}, f, indent=1)
-    text = markdown(summary, args, n, info)
-    with open(stem + ".md", "w") as f:
-        f.write(text)
-    print(text)
-    print(f"wrote {stem}.json and {stem}.md")
+    J.write_results(f"{args.out}_{args.preset}",
+                    {"args": vars(args), "candidates": n, "info": info, "summary": summary, "states": rows},
+                    markdown(summary, args, n, info))
 
 
 if __name__ == "__main__":
