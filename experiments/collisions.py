@@ -31,7 +31,10 @@ from collections import Counter
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import _junctions as J  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TURN_DEG = 20.0
@@ -57,21 +60,15 @@ def parse_args(argv=None):
 
 def box_gaps_fn():
     import jax
-    import jax.numpy as jnp
 
     from vanderer_jax.env.env import _rect_gaps
 
-    return jax.jit(jax.vmap(lambda pose, half, boxes: _rect_gaps(pose, half, boxes), in_axes=(0, None, None)))
-
-
-def robot_to_world(pose, pts):
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.stack([pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]], -1)
+    return jax.jit(jax.vmap(_rect_gaps, in_axes=(0, None, None)))
 
 
 def plan_poses(start_pose, plan_robot, n_exec: int) -> np.ndarray:
     """Footprint poses along the executed part of the plan (from the car), every PLAN_STEP_M."""
-    pts = np.concatenate([[start_pose[:2]], robot_to_world(start_pose, np.asarray(plan_robot[:n_exec], np.float64))])
+    pts = np.concatenate([[start_pose[:2]], J.robot_to_world(start_pose, np.asarray(plan_robot[:n_exec], np.float64))])
     out = []
     for a, b in zip(pts[:-1], pts[1:]):
         d = b - a
