@@ -126,6 +126,33 @@ if __name__ == "__main__":
     lines = ["Spearman rho of VCM novelty vs geometric novelty (pairs in brackets)", "",
              "| town | executed plan | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):
+        seeds = [int(s) for s in args.seeds.split(",")]
+        if args.report_only:  # from the raw arrays of an earlier run; nothing is run
+            execd, pooled, within = ([], []), ([], []), []
+            for seed in seeds:
+                path = os.path.join(raw_dir, f"{town}_s{seed}.npz")
+                if not os.path.exists(path):
+                    continue
+                z = np.load(path)
+                n, g = z["vcm_novelty"], z["geometric_novelty"]
+                ok = np.isfinite(n)
+                pooled[0].append(n[ok])
+                pooled[1].append(g[ok])
+                ex = z["guided"] & np.isfinite(z["executed_vcm_novelty"])
+                execd[0].append(z["executed_vcm_novelty"][ex])
+                execd[1].append(z["executed_geometric_novelty"][ex])
+                within += [spearman(n[i][ok[i]], g[i][ok[i]]) for i in range(len(n))
+                           if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0]
+            if not pooled[0]:
+                lines.append(f"| {town} | not run | | |")
+                continue
+            cells = []
+            for a, b in (execd, pooled):
+                a, b = np.concatenate(a), np.concatenate(b)
+                cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
+            cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
+            lines.append(f"| {town} | " + " | ".join(cells) + " |")
+            continue
         cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", "score_executed": True,
                                                         **({"cost": args.cost} if args.cost else {})},
                                               env={"town": town})
@@ -137,7 +164,7 @@ if __name__ == "__main__":
         execd, pooled, within = ([], []), ([], []), []
         # one jitted function per town (built outside the seed loop, so it compiles once)
         fn = jax.jit(lambda prm, a, b: explore.run_episode(prm, cfg, env, b, args.calls or CALLS[town], reset_key=a))
-        for seed in tqdm([int(s) for s in args.seeds.split(",")], desc=f"curiosity_correlation {town}", unit="seed"):
+        for seed in tqdm(seeds, desc=f"curiosity_correlation {town}", unit="seed"):
             rk, pk = seed_keys(seed)
             _, _, trace = fn(params, rk, pk)
             g = geometric_novelty(trace, trace.start_pose)  # (calls, N)
