@@ -14,9 +14,18 @@ from vanderer_jax.config import get_preset  # noqa: E402
 from vanderer_jax.sweep import RunSpec, run_sweep  # noqa: E402
 
 TOWNS = ("town01", "town02", "town03", "town04", "town05")
-SEEDS = (0, 1, 2)
-# Policy calls per town (~1 s each): long enough that no town is close to fully explored.
-CALLS = {"town01": 300, "town02": 200, "town03": 400, "town04": 400, "town05": 400}
+# The paper's protocol. Every run drives a fixed distance, the paper's: its Table I gives the same
+# Area / APL for every method of a town (3.9 km, 1.97 km in town02), as the paper's "fixed number
+# of simulation steps" with consistent waypoint spacing does. Our methods drive 3.1-3.8 m per
+# policy call (they differ by 10 % in a town), so a fixed number of calls would give them
+# different distances: each run instead stops at the distance (`run_episode(distance_m=...)`).
+DISTANCE_M = {"town01": 3940.0, "town02": 1970.0, "town03": 3910.0, "town04": 3930.0, "town05": 3950.0}
+# The runs' call cap: a run slower than this (m per call) ends at the cap, short of the distance.
+SLOWEST_M_PER_CALL = 2.5
+CALLS = {t: int(np.ceil(d / SLOWEST_M_PER_CALL)) for t, d in DISTANCE_M.items()}
+# Start poses: 10 per town, the same for every method (a 13 % area effect needs ~35 pairs for
+# two standard errors at 300 calls).
+SEEDS = tuple(range(10))
 LABELS = {
     "nomad": "NoMaD", "rnd": "DP-RND", "random": "NoMaD*", "greedy": "greedy (w/o guidance)",
     "vanderer": "VANDERER", "no_frm": "w/o FRM", "no_dp": "w/o DP", "grad": "gradient guidance",
@@ -32,7 +41,14 @@ def parser(desc: str) -> argparse.ArgumentParser:
     p.add_argument("--preset", default="cpu", help="paper | cpu | cpu_fast | tiny")
     p.add_argument("--towns", default=",".join(TOWNS))
     p.add_argument("--seeds", default=",".join(map(str, SEEDS)))
-    p.add_argument("--calls", type=int, default=None, help="override the per-town policy calls")
+    p.add_argument("--calls", type=int, default=None,
+                   help="a fixed number of policy calls per run instead of the distance budget")
+    p.add_argument("--distance-fraction", type=float, default=1.0,
+                   help="drive this fraction of the paper's distance (quick checks; default the whole)")
+    p.add_argument("--processes", type=int, default=1,
+                   help="run the sweep as this many processes, one run at a time each, pinned to a "
+                        "core each (the cheaper path on a CPU: an unbatched run skips gated work)")
+    p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)  # a child of --processes
     p.add_argument("--runs", default=None, help="folder of per-run JSONs (default experiments/results/runs_<preset>)")
     p.add_argument("--weights", default=None, help="weights folder (default: shipped)")
     p.add_argument("--random-init", action="store_true", help="untrained nets (smoke test only)")
@@ -128,13 +144,67 @@ def pack_runs(folder: str) -> str:
     return archive
 
 
+def run_length(args, town: str) -> tuple[int, float | None]:
+    """(policy calls, distance budget in m or None) of one run in `town` under `args`."""
+    if args.calls:
+        return args.calls, None
+    frac = getattr(args, "distance_fraction", 1.0)
+    return int(np.ceil(CALLS[town] * frac)), DISTANCE_M[town] * frac
+
+
+def _spawn_processes(args) -> None:
+    """Rerun this script as `args.processes` children, child i pinned to core i. The children
+    share the runs through claim files (`run_sweep(claim=True)`): each run is done by the first
+    child that reaches it, and written as it ends, so the sweep resumes run by run."""
+    import subprocess
+
+    from vanderer_jax.sweep import clear_claims
+
+    n = args.processes
+    clear_claims(runs_dir(args))
+    cores = sorted(os.sched_getaffinity(0))
+    argv = [a for a in sys.argv if not a.startswith("--processes")]
+    if "--processes" in sys.argv:  # "--processes N" as two words
+        i = sys.argv.index("--processes")
+        argv = sys.argv[:i] + sys.argv[i + 2:]
+    procs = []
+    for i in range(n):
+        cmd = [sys.executable, *argv, "--worker"]
+        core = cores[i % len(cores)]
+        procs.append(subprocess.Popen(cmd, preexec_fn=lambda c=core: os.sched_setaffinity(0, {c})))
+    try:
+        codes = [p.wait() for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        clear_claims(runs_dir(args))
+    if any(codes):
+        raise SystemExit(f"--processes: child exit codes {codes}; finished runs are kept, rerun to resume")
+
+
 def sweep(args, methods: list[tuple[str, str | None]]):
-    """Run (method, cost) x towns x seeds, grouped by town so each group has one call count."""
+    """Run (method, cost) x towns x seeds, grouped by town so each group has one run length.
+
+    With `--processes N` (N > 1) the runs go to N child processes (`_spawn_processes`); this
+    process then only reads the finished runs."""
     towns = args.towns.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     cfg = get_preset(args.preset)
     if args.calls is not None and args.calls < 1:  # 0 must not silently mean "the default"
         raise SystemExit(f"--calls must be >= 1 (policy calls per run), got {args.calls}")
+    frac = getattr(args, "distance_fraction", 1.0)
+    if not (np.isfinite(frac) and 0 < frac <= 10):
+        raise SystemExit(f"--distance-fraction must be in (0, 10], got {frac}")
+    procs = getattr(args, "processes", 1)
+    if procs < 1:
+        raise SystemExit(f"--processes must be >= 1, got {procs}")
+    if procs > 1 and not getattr(args, "report_only", False):
+        if getattr(args, "group_towns", False):
+            raise SystemExit("--processes runs one run at a time; it cannot be combined with --group-towns")
+        _spawn_processes(args)
+        args.report_only = True
+    worker = getattr(args, "worker", False)
     results = []
     if getattr(args, "report_only", False):
         from vanderer_jax.sweep import read_result, result_path
@@ -151,11 +221,30 @@ def sweep(args, methods: list[tuple[str, str | None]]):
         specs = [RunSpec(m, t, s, c) for m, c in methods for t in towns for s in seeds]
         return run_sweep(specs, cfg, runs_dir(args), args.calls, force=args.force,
                          weights_dir=args.weights, random_init=args.random_init, group_towns=True)
+    if worker:
+        # One run at a time, start pose by start pose (every town and method of seed 0 first), so
+        # that an unfinished sweep still holds comparable pairs; the persistent compilation cache
+        # makes each (method, town)'s program compile once for both processes.
+        from vanderer_jax.cli import enable_compilation_cache
+
+        enable_compilation_cache()
+        for s in seeds:
+            for town in towns:
+                calls, distance = run_length(args, town)
+                for m, c in methods:
+                    for r in run_sweep([RunSpec(m, town, s, c)], cfg, runs_dir(args), calls, force=args.force,
+                                       weights_dir=args.weights, random_init=args.random_init,
+                                       distance_m=distance, runs_per_batch=1, claim=True, progress=False):
+                        mt = r["metrics"]
+                        print(f"[pid {os.getpid()}] {r['run_id']}: {mt['area_m2']:.0f} m^2, "
+                              f"{mt['path_length_m']:.0f} m in {mt['policy_calls']:.0f} calls, "
+                              f"{r['seconds_per_call']:.3f} s/call ({r['date']})", flush=True)
+        raise SystemExit(0)  # a worker only runs; the parent process writes the tables
     for town in towns:
-        calls = args.calls or CALLS[town]
+        calls, distance = run_length(args, town)
         specs = [RunSpec(m, town, s, c) for m, c in methods for s in seeds]
         results += run_sweep(specs, cfg, runs_dir(args), calls, force=args.force,
-                             weights_dir=args.weights, random_init=args.random_init)
+                             weights_dir=args.weights, random_init=args.random_init, distance_m=distance)
     return results
 
 

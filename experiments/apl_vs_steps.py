@@ -1,5 +1,6 @@
 """Fig. 6: APL against simulation steps for random (NoMaD*), greedy and VANDERER, per town,
-with bands of ± one std over seeds."""
+with bands of ± one std over seeds. Runs with a distance budget (the default protocol) are drawn
+against the distance driven instead: their calls differ, their distance does not."""
 
 import matplotlib
 
@@ -22,16 +23,21 @@ if __name__ == "__main__":
     fig, axes = plt.subplots(2, len(towns), figsize=(4 * len(towns), 6.4), squeeze=False)
     for j, t in enumerate(towns):
         ax, ax_area = axes[0][j], axes[1][j]
-        lo, hi = np.inf, -np.inf
+        lo, hi, budget = np.inf, -np.inf, None
         for m, c in methods:
             rs = group(res, m, c, t)
             if not rs:
                 continue
             area = np.array([r["trace"]["area_m2"] for r in rs])
             length = np.array([r["trace"]["path_length_m"] for r in rs])
+            budget = rs[0].get("distance_budget_m")
+            if budget:  # distance-budget runs: on a common grid of distance driven (runs' calls differ)
+                steps = np.linspace(budget / 100, budget, 100)
+                area = np.array([np.interp(steps, l, a) for l, a in zip(length, area)])
+                length = np.broadcast_to(steps, area.shape)
+            else:
+                steps = (np.arange(area.shape[1]) + 1) * rs[0]["config"]["env"]["substeps"]
             apl = area / np.maximum(length, 1e-6)
-            sub = rs[0]["config"]["env"]["substeps"]
-            steps = (np.arange(apl.shape[1]) + 1) * sub
             for a_, y in ((ax, apl), (ax_area, area)):
                 mu, sd = y.mean(0), y.std(0)
                 a_.plot(steps, mu, label=label(m, c))
@@ -45,7 +51,7 @@ if __name__ == "__main__":
             ax.set_ylim(lo - pad, hi + pad)
         ax.set_title(t)
         ax.set_ylabel("APL (m)")
-        ax_area.set_xlabel("simulation steps")
+        ax_area.set_xlabel("distance driven (m)" if budget else "simulation steps")
         ax_area.set_ylabel("area (m²)")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"APL and area vs simulation steps ({args.preset} preset, mean ± std over seeds)")

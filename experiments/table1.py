@@ -1,10 +1,16 @@
-"""Table I: NoMaD, DP-RND, NoMaD*, VANDERER (default and literal cost) x 5 towns x 3 seeds.
+"""Table I: NoMaD, DP-RND, NoMaD*, VANDERER (default and literal cost) x 5 towns x 10 start poses.
 
-    python experiments/table1.py --preset cpu     # CPU preset
-    python experiments/table1.py --preset paper   # on the GPU
+    python experiments/table1.py --preset cpu --processes 2     # the paper's protocol on a 2-core CPU
+    python experiments/table1.py --preset cpu --only random,vanderer --processes 2
+    python experiments/table1.py --preset paper                 # on the GPU (one batch per row)
 
-Area (m^2) and APL (m) per town, mean ± std over seeds; PF averaged over towns. Resumable: each
-run is its own JSON in the runs folder; a rerun skips finished runs (`--force` redoes them).
+The protocol (experiments/_common.py): every run drives the paper's distance (3.9 km; 1.97 km in
+town02) from start poses 0..9, the same for every method. Area (m^2) and APL (m) per town, mean ±
+std over start poses; PF averaged over towns; then every row paired against NoMaD* and against
+NoMaD (same town and start pose) per town and pooled, with standard errors and wins; then the
+area at 25 / 50 / 75 / 100 % of the distance. Resumable: each run is its own JSON in the runs
+folder; a rerun skips finished runs (`--force` redoes them); `--processes 2` runs one run at a
+time per core.
 """
 
 from _common import fmt, group, label, mean_std, parser, result_file, sweep, write_text
@@ -32,28 +38,88 @@ def table(results, methods, towns):
     return "\n".join(lines) + "\n"
 
 
+def _se(v):
+    return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+
+
 def paired_table(results, methods, towns, ref=("random", None)):
-    """Area and APL of each row minus the reference row's (NoMaD*) in the SAME (town, seed): the
-    runs share start poses, so the pairing removes most of the between-start variance that the
-    per-town std above carries. Mean and standard error over the pairs, and wins (area)."""
+    """Area and APL of each row minus the reference row's in the SAME (town, start pose): the runs
+    share start poses, so the pairing removes most of the between-start variance that the
+    per-town std above carries. Per town and pooled over towns: pairs, mean difference, its
+    standard error, relative to the reference's mean area, and wins (area)."""
     refs = {(t, r["seed"]): r["metrics"] for t in towns for r in group(results, *ref, t)}
     lines = [f"Paired against {label(*ref)} (same town and start pose):", "",
-             "| Method | pairs | mean area difference (m^2) | s.e. | relative | wins | mean APL difference (m) | s.e. |",
-             "|---|---|---|---|---|---|---|---|"]
-    base = np.mean([m["area_m2"] for m in refs.values()]) if refs else float("nan")
+             "| Method | town | pairs | mean area difference (m^2) | s.e. | relative | wins | mean APL difference (m) | s.e. |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m, c in methods:
         if (m, c) == ref:
             continue
-        pairs = [(r["metrics"], refs[(t, r["seed"])]) for t in towns for r in group(results, m, c, t)
-                 if (t, r["seed"]) in refs]
-        if not pairs:
-            lines.append(f"| {label(m, c)} | 0 | not run | | | | | |")
-            continue
-        d = np.asarray([a["area_m2"] - b["area_m2"] for a, b in pairs])
-        a = np.asarray([x["apl_m"] - y["apl_m"] for x, y in pairs])
-        se = (lambda v: v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan"))
-        lines.append(f"| {label(m, c)} | {len(d)} | {d.mean():+.0f} | {se(d):.0f} | {100 * d.mean() / base:+.1f} % "
-                     f"| {int((d > 0).sum())}/{len(d)} | {a.mean():+.2f} | {se(a):.2f} |")
+        pooled = []
+        for t in towns + ["pooled"]:
+            if t == "pooled":
+                pairs = pooled
+                if len(towns) < 2:
+                    continue
+            else:
+                pairs = [(r["metrics"], refs[(t, r["seed"])]) for r in group(results, m, c, t)
+                         if (t, r["seed"]) in refs]
+                pooled += pairs
+            if not pairs:
+                lines.append(f"| {label(m, c)} | {t} | 0 | not run | | | | | |")
+                continue
+            d = np.asarray([a["area_m2"] - b["area_m2"] for a, b in pairs])
+            a = np.asarray([x["apl_m"] - y["apl_m"] for x, y in pairs])
+            base = np.mean([b["area_m2"] for _, b in pairs])
+            name = f"**{t}**" if t == "pooled" else t
+            lines.append(f"| {label(m, c)} | {name} | {len(d)} | {d.mean():+.0f} | {_se(d):.0f} | "
+                         f"{100 * d.mean() / base:+.1f} % | {int((d > 0).sum())}/{len(d)} | {a.mean():+.2f} | {_se(a):.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def protocol_line(results) -> str:
+    """What the runs are: their distance budgets (or call counts), start poses, machines."""
+    if not results:
+        return "No finished runs.\n\n"
+    budgets = sorted({(r["town"], r.get("distance_budget_m"), r["policy_calls"]) for r in results})
+    length = ", ".join(f"{t} {b / 1000:.2f} km (cap {c} calls)" if b else f"{t} {c} calls" for t, b, c in budgets)
+    seeds = sorted({r["seed"] for r in results})
+    machines = sorted({r.get("machine", "?") for r in results})
+    return (f"Runs: {length}; start poses {seeds[0]}..{seeds[-1]} ({len(results)} runs); "
+            f"machine {', '.join(machines)}.\n\n")
+
+
+FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
+def at_fraction(res: dict, q: float) -> tuple[float, float]:
+    """(area m^2, APL m) of a run when it had driven `q` of its distance budget (of its calls,
+    for a fixed-call run): the first call at or past it."""
+    tr = res["trace"]
+    area, length = np.asarray(tr["area_m2"]), np.asarray(tr["path_length_m"])
+    budget = res.get("distance_budget_m")
+    if budget:
+        past = np.nonzero(length >= q * budget)[0]
+        i = past[0] if len(past) else len(length) - 1
+    else:
+        i = max(0, int(np.ceil(q * len(length))) - 1)
+    return float(area[i]), float(area[i] / max(length[i], 1e-6))
+
+
+def progress_table(results, methods, towns):
+    """Mean area over start poses at 25 / 50 / 75 / 100 % of the distance (the paper's Fig. 6 from
+    the same runs), per town; and how many runs reached the distance before their call cap."""
+    head = "| Method | town | runs | reached | " + " | ".join(f"area @ {int(100 * q)} %" for q in FRACTIONS) + " |"
+    lines = ["Explored area along the run (mean ± std over start poses):", "", head,
+             "|" + "---|" * (4 + len(FRACTIONS))]
+    for m, c in methods:
+        for t in towns:
+            rs = group(results, m, c, t)
+            if not rs:
+                continue
+            reached = sum(1 for r in rs if not r.get("distance_budget_m")
+                          or r["metrics"]["path_length_m"] >= r["distance_budget_m"])
+            cells = [fmt(mean_std([at_fraction(r, q)[0] for r in rs])) for q in FRACTIONS]
+            lines.append(f"| {label(m, c)} | {t} | {len(rs)} | {reached}/{len(rs)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -80,5 +146,6 @@ if __name__ == "__main__":
     res = sweep(args, methods)
     towns = args.towns.split(",")
     write_text(args.out or result_file(args, "table1", "md"),
-               table(res, methods, towns) + "\n" + paired_table(res, methods, towns)
-               + ("\n" + paired_table(res, EXTRAS, towns, ref=("nomad", None)) if args.extras else ""))
+               protocol_line(res) + table(res, methods, towns) + "\n" + paired_table(res, methods, towns)
+               + "\n" + paired_table(res, methods, towns, ref=("nomad", None))
+               + "\n" + progress_table(res, methods, towns))

@@ -297,7 +297,11 @@ class GuidanceConfig:
     cem_iters: int = 2  # L
     reset_period: int = 10  # P: reset the noise distribution to N(0, I) every P calls
     min_std: float = 0.1  # CEM std floor
-    variance_threshold: float = 0.5  # metres: skip guidance if candidates' final waypoints spread less
+    # metres: skip guidance (and, unbatched, the world model and the matching) if the candidates'
+    # final waypoints spread less. 2 m: in the junction benchmark's 100 trials every decision is
+    # the same as with 0.5 m, and the gate shuts 63 % of calls instead of 21 %
+    # (docs/results.md#the-variance-gate)
+    variance_threshold: float = 2.0
     db_capacity: int = 256  # database entries
     db_stride: int = 2  # insert the current latent every db_stride calls (at the start of a run)
     # "thin": when the database is full, keep every other entry and double the stride, so that it

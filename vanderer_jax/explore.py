@@ -78,9 +78,33 @@ def _record(state, wp, info):
             state.info["bad_action"])
 
 
+def _idle_record(state, rec_struct):
+    """What a call after the distance budget records: the car stands where it is, nothing is
+    planned (zeros, -inf scores, chosen -1), the metrics stay as they are."""
+    z = [jnp.zeros(x.shape, x.dtype) for x in rec_struct]
+    f = dict(zip(EpisodeTrace._fields, z))
+    f["positions"] = jnp.broadcast_to(_pose(state)[:2], f["positions"].shape).astype(f["positions"].dtype)
+    f["poses"] = _pose(state).astype(f["poses"].dtype)
+    f["novelty"] = jnp.full(f["novelty"].shape, -jnp.inf, f["novelty"].dtype)
+    f["chosen"] = jnp.full((), -1, f["chosen"].dtype)
+    f["executed_novelty"] = jnp.full((), jnp.nan, f["executed_novelty"].dtype)
+    f["area_m2"] = state.metrics["area_m2"].astype(f["area_m2"].dtype)
+    f["path_length_m"] = state.metrics["path_length_m"].astype(f["path_length_m"].dtype)
+    return tuple(f[k] for k in EpisodeTrace._fields[: len(rec_struct)])
+
+
 def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_calls: int,
-                reset_key=None):
-    """A whole exploration run as one pure function (jit with cfg, env, num_calls static).
+                reset_key=None, distance_m: float | None = None, skip_idle: bool = False):
+    """A whole exploration run as one pure function (jit with cfg, env, num_calls, distance_m,
+    skip_idle static).
+
+    `distance_m`: the run's distance budget (the paper's protocol: every method drives the same
+    distance). A call made once the path length has reached it is idle: no plan, no simulation,
+    the metrics stay. `num_calls` is then the cap: a run that has not reached the budget by then
+    ends there. The idle calls are computed and discarded (a select), unless `skip_idle`: then a
+    `lax.cond` skips them, for a run that is not vmapped (under vmap a cond computes both
+    branches anyway, and JAX's custom_vmap, the renderer's batching rule, cannot sit inside a
+    vmapped cond).
 
     Returns (final env state, final memory, EpisodeTrace).
     """
@@ -89,21 +113,33 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
     memory = guidance.init_memory(params, cfg)
     start = _pose(state)
 
-    def one_call(carry, k):
-        state, memory = carry
+    def active_call(state, memory, k):
         oracle = dict(env=env, env_state=state) if guidance.needs_env(cfg) else {}
         # newest frame only: the older context latents are cached in memory.context
         wp, memory, info = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k, **oracle)
         state = env.step(state, wp)
         return (state, memory), _record(state, wp, info)
 
+    def one_call(carry, k):
+        state, memory = carry
+        if distance_m is None:
+            return active_call(state, memory, k)
+        rec_struct = jax.eval_shape(active_call, state, memory, k)[1]
+        done = state.metrics["path_length_m"] >= distance_m
+        idle = lambda s, m, _: ((s, m), _idle_record(s, rec_struct))  # noqa: E731
+        if skip_idle:
+            return jax.lax.cond(done, idle, active_call, state, memory, k)
+        return jax.tree.map(lambda a, b: jnp.where(done, a, b), idle(state, memory, k),
+                            active_call(state, memory, k))
+
     (state, memory), rec = jax.lax.scan(one_call, (state, memory), jax.random.split(k_run, num_calls))
     return state, memory, EpisodeTrace(*rec, start_pose=start)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "env", "num_calls"))
-def run_episode_jit(params, cfg, env, key, num_calls):
-    return run_episode(params, cfg, env, key, num_calls)
+@functools.partial(jax.jit, static_argnames=("cfg", "env", "num_calls", "distance_m"))
+def run_episode_jit(params, cfg, env, key, num_calls, distance_m=None):
+    """`run_episode`, jitted, for one run (not vmapped: idle calls are skipped)."""
+    return run_episode(params, cfg, env, key, num_calls, distance_m=distance_m, skip_idle=True)
 
 
 class ExploreResult(NamedTuple):

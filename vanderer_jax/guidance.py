@@ -109,7 +109,8 @@ class Memory(NamedTuple):
 
 
 class StepInfo(NamedTuple):
-    novelty: jax.Array  # (N,) scores of the last CEM iteration's candidates (-inf where unused)
+    novelty: jax.Array  # (N,) scores of the last CEM iteration's candidates (-inf where unscored:
+    # strategies without scores, and CEM iterations whose variance gate was shut)
     candidates: jax.Array  # (N, H, 2) candidate waypoints of the last iteration (metres)
     chosen: jax.Array  # () int32, index of the executed candidate when one was executed, else -1
     executed_novelty: jax.Array  # () novelty of the executed plan as the VCM scored it (nan if unscored)
@@ -596,11 +597,20 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
             k_s, k_e = jax.random.split(k)
             flat = cem.sample(st, k_s, n)
             cands = propose(flat)
-            scores = evaluate(cands, k_e)
+            # The variance gate (the paper: guidance only when the candidates differ enough) is a
+            # real branch: a run that is not vmapped skips the world model and the matching when
+            # the gate is shut (under vmap lax.cond runs both branches and selects).
+            # oracle_wm renders inside its score, and the renderer's batching rule (custom_vmap)
+            # cannot sit inside a vmapped cond: its gate stays a select.
+            spread_ok = candidate_spread(cands) >= g.variance_threshold
+            unscored = jnp.full((n,), -jnp.inf, jnp.float32)
+            if strategy == "oracle_wm":
+                scores = jnp.where(spread_ok, evaluate(cands, k_e), unscored)
+            else:
+                scores = jax.lax.cond(spread_ok, lambda: evaluate(cands, k_e), lambda: unscored)
             nonfinite = jnp.any(jnp.isnan(scores))
             known = jnp.any(jnp.isfinite(scores))  # +inf everywhere = empty database
-            spread = candidate_spread(cands)
-            guided = known & ~nonfinite & (spread >= g.variance_threshold)
+            guided = known & ~nonfinite & spread_ok
             upd = cem.update(st, flat, scores, g.top_r, g.min_std)
             st = jax.tree.map(lambda a, b: jnp.where(guided, a, b), upd, st)
             return st, (scores, cands, guided, nonfinite)

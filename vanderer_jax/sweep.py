@@ -9,6 +9,11 @@ All seeds of one (method, town) run together as ONE jitted, vmapped episode
 seed s is drawn from `key(s)`, the same for every method, so methods are compared from the same
 starts.
 
+On a CPU the cheaper path is one run at a time per core (`runs_per_batch=1`, one process per
+core sharing the runs through claim files, `claim=True`; `experiments/_common.py --processes 2`):
+batching gains nothing on two cores, and an unvmapped run's `lax.cond`s really skip work (the
+variance gate's world model and matching, the calls after a distance budget `distance_m`).
+
 Scale-out (`run_sweep(..., devices=...)`, `vanderer_jax.distributed`): the batch of environments
 is sharded over a one-axis device mesh (``"batch"``). Keys (and town indices) are padded to a
 multiple of the device count by repeating the last entry and placed with
@@ -140,10 +145,10 @@ class _CountBadActions:
         return getattr(self._env, name)
 
 
-def _episode(params, cfg: Preset, env, key, num_calls: int, reset_key):
-    """One run -> (metrics with FAULT_COUNTS, trace)."""
+def _episode(params, cfg: Preset, env, key, num_calls: int, reset_key, distance_m=None, alone=False):
+    """One run -> (metrics with FAULT_COUNTS, trace). `alone`: not vmapped (idle calls skipped)."""
     state, memory, trace = explore.run_episode(params, cfg, _CountBadActions(env), key, num_calls,
-                                               reset_key=reset_key)
+                                               reset_key=reset_key, distance_m=distance_m, skip_idle=alone)
     zero = jnp.zeros((), jnp.int32)
     frames = memory.nonfinite_frames if memory.nonfinite_frames is not None else zero
     metrics = {**state.metrics, "nonfinite_frames": frames,
@@ -198,7 +203,7 @@ class _TownEnv:
 
 
 def _sharded_episode_fn(cfg: Preset, env, num_calls: int, mesh, multi_town: bool,
-                        stacked_params: bool):
+                        stacked_params: bool, distance_m=None, batch: int = 2):
     rep, bat = distributed.replicated(mesh), distributed.batch_sharding(mesh)
 
     def one(params, reset_data, key_data, town):
@@ -206,19 +211,31 @@ def _sharded_episode_fn(cfg: Preset, env, num_calls: int, mesh, multi_town: bool
             params = jax.tree.map(lambda x: x[town], params)
         e = _TownEnv(env, town) if multi_town else env
         return _episode(params, cfg, e, jax.random.wrap_key_data(key_data), num_calls,
-                        jax.random.wrap_key_data(reset_data))
+                        jax.random.wrap_key_data(reset_data), distance_m, alone=batch == 1)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)), in_shardings=(rep, bat, bat, bat),
-                   out_shardings=bat)
+    if batch == 1:
+        # one run: no vmap, so that lax.cond (the variance gate, the distance budget) really
+        # skips work instead of running both branches and selecting
+        def run(params, reset_data, key_data, town):
+            out = one(params, reset_data[0], key_data[0], town[0])
+            return jax.tree.map(lambda x: x[None], out)
+    else:
+        run = jax.vmap(one, in_axes=(None, 0, 0, 0))
+    return jax.jit(run, in_shardings=(rep, bat, bat, bat), out_shardings=bat)
 
 
 def run_batch(params, cfg: Preset, env, seeds: list[int], num_calls: int, mesh=None,
-              town_index: list[int] | None = None, stacked_params: bool = False) -> dict:
+              town_index: list[int] | None = None, stacked_params: bool = False,
+              distance_m: float | None = None, compiled_cache: dict | None = None) -> dict:
     """One sharded, jitted, vmapped episode over `seeds` (optionally each in its own town).
 
     mesh: a one-axis ``"batch"`` Mesh, or what `distributed.make_mesh` takes (None = every
     device). town_index: per-run index into `env.town_names` (a multi-town env), None = town 0.
     stacked_params: `params` leaves carry a leading town axis (per-town weights).
+    distance_m: each run's distance budget (`explore.run_episode`; `num_calls` is then the cap).
+    A batch of one runs unvmapped (its `lax.cond`s skip work).
+    compiled_cache: a dict kept by the caller for one (cfg, env, params layout): batches of the
+    same shape reuse its compiled program (`compile_s` is then 0).
     Returns host-side `metrics`, `trace` (padding dropped), `wall_s` (compile + run), `compile_s`,
     `run_s`, `devices` (mesh size), `padded` (batch size after padding), `sharded_over` (devices
     the outputs really spanned).
@@ -232,11 +249,16 @@ def run_batch(params, cfg: Preset, env, seeds: list[int], num_calls: int, mesh=N
     multi_town = town_index is not None
     towns = distributed.pad_batch(np.asarray(town_index if multi_town else [0] * n, np.int32), size)
     bat, rep = distributed.batch_sharding(mesh), distributed.replicated(mesh)
-    fn = _sharded_episode_fn(cfg, env, num_calls, mesh, multi_town, stacked_params)
     t0 = time.perf_counter()
     args = (distributed.put_tree(params, rep), distributed.put_global(rk, bat),
             distributed.put_global(pk, bat), distributed.put_global(towns, bat))
-    compiled = fn.lower(*args).compile()
+    key = (num_calls, mesh, multi_town, stacked_params, distance_m, size)
+    compiled = None if compiled_cache is None else compiled_cache.get(key)
+    if compiled is None:
+        fn = _sharded_episode_fn(cfg, env, num_calls, mesh, multi_town, stacked_params, distance_m, size)
+        compiled = fn.lower(*args).compile()
+        if compiled_cache is not None:
+            compiled_cache[key] = compiled
     t1 = time.perf_counter()
     metrics, trace = compiled(*args)
     jax.block_until_ready((metrics, trace))
@@ -289,7 +311,8 @@ def _config_diff(old, new, prefix="") -> list[str]:
     return out
 
 
-def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | None:
+def stale_reason(result: dict, config: dict, weights, num_calls: int,
+                 distance_m: float | None = None) -> str | None:
     """Why a finished run's JSON does not hold the run this sweep would make (None if it does):
     other weights, another call count, or a config that differs in a field the run's strategy
     reads. Reusing such a file would put numbers from other nets into a table that names the
@@ -298,6 +321,8 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | N
         return f"weights {result.get('weights')} != {weights}"
     if result.get("policy_calls") != num_calls:
         return f"policy_calls {result.get('policy_calls')} != {num_calls}"
+    if result.get("distance_budget_m") != distance_m:
+        return f"distance budget {result.get('distance_budget_m')} != {distance_m}"
     diff = [k for k in _config_diff(_as_json(result.get("config") or {}), _as_json(config))
             if k not in EXECUTION_ONLY_FIELDS]
     method = result.get("method")
@@ -309,7 +334,8 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int) -> str | N
 
 
 def pending(specs: Iterable[RunSpec], out_dir: str, force: bool, current=None,
-            num_calls: int | None = None, log=print, clean_before: float | None = None) -> list[RunSpec]:
+            num_calls: int | None = None, log=print, clean_before: float | None = None,
+            distance_m: float | None = None) -> list[RunSpec]:
     """The specs to run: all with `force`, else those without a readable result file (a
     truncated, empty or non-JSON one is reported in one line and rerun), and (when
     `current(spec) -> (config_dict, weights_hashes)` is given) those whose file is stale.
@@ -330,11 +356,34 @@ def pending(specs: Iterable[RunSpec], out_dir: str, force: bool, current=None,
         if res is None:
             todo.append(s)
         elif current is not None:
-            why = stale_reason(res, *current(s), num_calls)
+            why = stale_reason(res, *current(s), num_calls, distance_m)
             if why:
                 log(f"sweep: {s.run_id} is stale ({why}); rerunning it")
                 todo.append(s)
     return todo
+
+
+CLAIM_SUFFIX = ".claim"
+
+
+def _claim(out_dir: str, spec: RunSpec) -> bool:
+    """Take `spec` for this process: True if this call created its claim file (atomic O_EXCL)."""
+    try:
+        os.close(os.open(os.path.join(out_dir, f".{spec.run_id}{CLAIM_SUFFIX}"), os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        return True
+    except FileExistsError:
+        return False
+
+
+def clear_claims(out_dir: str) -> int:
+    """Remove the claim files of a multi-process sweep (before it starts and after it ends: a claim
+    left by a killed process would otherwise keep its run from ever being done)."""
+    if not os.path.isdir(out_dir):
+        return 0
+    names = [f for f in os.listdir(out_dir) if f.startswith(".") and f.endswith(CLAIM_SUFFIX)]
+    for f in names:
+        os.remove(os.path.join(out_dir, f))
+    return len(names)
 
 
 def _check_writable(out_dir: str) -> None:
@@ -370,8 +419,17 @@ def _group_specs(todo: list[RunSpec], group_towns: bool) -> dict[tuple, list[Run
 def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: int,
               force: bool = False, weights_dir: str | None = None, random_init: bool = False,
               keep_trace: bool = True, progress: bool = True, make_env=None,
-              devices=None, group_towns: bool = False, distributed_init: bool | None = None):
+              devices=None, group_towns: bool = False, distributed_init: bool | None = None,
+              distance_m: float | None = None, runs_per_batch: int | None = None,
+              claim: bool = False):
     """Run every pending spec; returns the list of result dicts that now exist for `specs`.
+
+    distance_m: the distance budget of every run (`explore.run_episode`); `num_calls` is then the
+    cap. runs_per_batch: at most this many runs per batched program (None = a whole group); 1
+    runs each run alone, unvmapped (its `lax.cond`s skip work: the cheaper path on a CPU) and
+    written as soon as it ends. claim: several processes share the sweep: each run is taken by
+    the first process that creates its claim file (`_claim`; needs runs_per_batch=1), so each run
+    is done once whichever process gets to it; the launcher removes the claims (`clear_claims`).
 
     devices: None = every device of the job, an int n = the first n, a device list, or a Mesh;
     each group's batch is sharded over them (module docstring). group_towns: batch the towns of
@@ -417,8 +475,14 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
         cfg, _, hashes = setup(spec.method, spec.cost, spec.town)
         return config_dict(cfg), hashes
 
+    if runs_per_batch is not None and (not isinstance(runs_per_batch, (int, np.integer)) or runs_per_batch < 1):
+        raise ValueError(f"run_sweep: runs_per_batch must be an int >= 1 or None, got {runs_per_batch!r}")
+    if claim and runs_per_batch != 1:
+        raise ValueError("run_sweep: claim=True shares runs between processes one by one: it needs runs_per_batch=1")
+    if distance_m is not None and not (np.isfinite(distance_m) and distance_m > 0):
+        raise ValueError(f"run_sweep: distance_m must be a positive number of metres or None, got {distance_m!r}")
     todo = pending(specs, out_dir, force, current=current, num_calls=num_calls,
-                   log=print if writer else (lambda *_: None), clean_before=start)
+                   log=print if writer else (lambda *_: None), clean_before=start, distance_m=distance_m)
     if writer and todo:
         _check_writable(out_dir)
     written = 0
@@ -439,12 +503,23 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             else:
                 parts.append([t])
         for part in parts:
-            batches.append((method, cost, part, [s for s in group if s.town in part], sets))
+            runs = [s for s in group if s.town in part]
+            step = runs_per_batch or len(runs)
+            for i in range(0, len(runs), step):
+                batches.append((method, cost, part, runs[i:i + step], sets))
 
+    envs: dict[tuple, tuple] = {}  # (method, cost, towns) -> (env, compiled programs): one compile each
     for method, cost, towns, group, sets in batches:
+        if claim and not _claim(out_dir, group[0]):
+            bar.update(len(group))  # another process of this sweep runs it
+            continue
+        towns = [t for t in towns if any(s.town == t for s in group)]  # a slice may hold fewer
         cfg0 = sets[towns[0]][0]
         multi = len(towns) > 1
-        env = make_env(tuple(towns) if multi else towns[0], cfg0.env)
+        ekey = (method, cost, tuple(towns))
+        if ekey not in envs:
+            envs[ekey] = (make_env(tuple(towns) if multi else towns[0], cfg0.env), {})
+        env, compiled_cache = envs[ekey]
         plist = [sets[t][1] for t in towns]
         stacked = multi and not all(_same_params(plist[0], p) for p in plist[1:])
         params = jax.tree.map(lambda *x: np.stack([np.asarray(v) for v in x]), *plist) if stacked else plist[0]
@@ -452,7 +527,8 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
         tidx = [towns.index(s.town) for s in group] if multi else None
         bar.set_postfix_str(f"{method}{'/' + cost if cost else ''} {','.join(towns)} "
                             f"runs={len(group)} devices={mesh.size}")
-        out = run_batch(params, cfg0, env, seeds, num_calls, mesh, town_index=tidx, stacked_params=stacked)
+        out = run_batch(params, cfg0, env, seeds, num_calls, mesh, town_index=tidx, stacked_params=stacked,
+                        distance_m=distance_m, compiled_cache=compiled_cache)
         metrics, trace, wall = out["metrics"], out["trace"], out["wall_s"]
         for i, spec in enumerate(group):
             cfg, _, hashes = sets[spec.town]
@@ -460,8 +536,10 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
             res = {
                 "run_id": spec.run_id, "method": method, "town": spec.town, "seed": spec.seed,
                 "cost": cost_spec(cfg.guidance), "policy_calls": num_calls, "metrics": m,
+                "distance_budget_m": distance_m,
                 "wall_s_group": wall, "seeds_in_group": len(group),
-                "seconds_per_call": wall / num_calls,
+                # per call made (a run with a distance budget makes fewer calls than its cap)
+                "seconds_per_call": wall / max(1.0, float(np.mean(metrics["policy_calls"]))),
                 "compile_s_group": out["compile_s"], "towns_in_group": list(towns),
                 "devices": out["devices"], "sharded_over": out["sharded_over"],
                 "batch_padded": out["padded"],
