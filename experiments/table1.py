@@ -55,7 +55,7 @@ def paired_table(results, methods, towns, ref=("random", None)):
         if (m, c) == ref:
             continue
         pooled = []
-        for t in towns + ["pooled"]:
+        for t in [*towns, "pooled"]:
             if t == "pooled":
                 pairs = pooled
                 if len(towns) < 2:

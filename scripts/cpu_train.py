@@ -6,6 +6,15 @@ here (`data.collect`), encodes it with the shipped VAE, trains `--net world_mode
 for a wall-clock budget, and writes `vanderer_jax/weights/<net>.msgpack` + its JSON manifest.
 
     python scripts/cpu_train.py --net world_model --preset cpu --frames 15000 --budget-s 1500
+
+`--net policy` trains our diffusion policy to a fixed number of optimiser steps (`--steps`, the
+schedule spans them), checkpointing every two minutes, so that a run stopped by `--budget-s` or
+killed continues where it was when started again with the same arguments (collection resumes
+too); once the base model is done, each town gets a fine-tune of `--finetune-steps` steps (the
+paper: 20 epochs per town after 100 on all towns), each resumable alike. The weights are written
+when their training is complete (`policy.msgpack`, `policy_<town>.msgpack`):
+
+    python scripts/cpu_train.py --net policy --preset cpu --frames 60000 --steps 8500 --budget-s 10000
 """
 
 from __future__ import annotations
@@ -22,7 +31,10 @@ sys.path.insert(0, ROOT)
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--net", default="world_model", choices=("world_model", "nomad"))
+    p.add_argument("--net", default="world_model", choices=("world_model", "nomad", "policy"))
+    p.add_argument("--steps", type=int, default=8500, help="policy: total optimiser steps of the base model")
+    p.add_argument("--finetune-steps", type=int, default=None,
+                   help="policy: steps per town fine-tune (default --steps / 25: 20 %% of the base epochs on a fifth of the data)")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data", default="data/cpu_collect", help="collected data folder (resumable)")
     p.add_argument("--frames", type=int, default=15000)
@@ -63,11 +75,25 @@ def main(argv=None) -> int:
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)
     tc = dataclasses.replace(tr.DEFAULTS[args.net], batch_size=args.batch_size, seed=args.seed)
     log_path = os.path.join(args.data, f"train_{args.net}.jsonl")
-    if args.net == "world_model":
+    if args.net in ("world_model", "policy"):
+        # the latents are kept beside the data (per VAE and data hash): a resumed run skips encoding
+        cache = os.path.join(args.data, f"latents_{vae_manifest.get('sha256', 'vae')[:12]}_"
+                                        f"{str(m.get('content_hash'))[:12]}.npz")
         t = time.time()
-        lat_train = ds.encode_latents(vae_params, vcfg, train.frames, chunk=128)
-        lat_val = ds.encode_latents(vae_params, vcfg, val.frames, chunk=128)
-        log(f"encode: {len(train) + len(val)} frames in {time.time() - t:.1f}s (std {np.std(lat_train):.3f})")
+        if os.path.exists(cache):
+            with np.load(cache) as z:
+                lat_train, lat_val = z["train"], z["val"]
+            log(f"encode: {len(train) + len(val)} latents read from {cache}")
+        else:
+            lat_train = ds.encode_latents(vae_params, vcfg, train.frames, chunk=128)
+            lat_val = ds.encode_latents(vae_params, vcfg, val.frames, chunk=128)
+            np.savez(cache + ".tmp.npz", train=lat_train, val=lat_val)
+            os.replace(cache + ".tmp.npz", cache)
+            log(f"encode: {len(train) + len(val)} frames in {time.time() - t:.1f}s (std {np.std(lat_train):.3f})")
+    if args.net == "policy":
+        return train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, tc, log_path, log,
+                                      m, towns, vae_manifest)
+    if args.net == "world_model":
         res = tr.train_world_model(train, val, lat_train, lat_val, preset.world_model, vcfg.latent_shape, tc=tc,
                                    budget_s=args.budget_s, log_path=log_path, progress=args.progress, log=log,
                                    seed=args.seed, ckpt_path=os.path.join(args.data, "ckpt_world_model"))
@@ -77,22 +103,68 @@ def main(argv=None) -> int:
                                   tc=tc, budget_s=args.budget_s, log_path=log_path, progress=args.progress,
                                   log=log, seed=args.seed)
         net_cfg = preset.nomad
-    import platform
-
-    cpu = platform.processor() or "cpu"
-    try:
-        cpu = next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except Exception:
-        pass
-    meta = {"net": args.net, "config": ckpt.config_dict(net_cfg), "preset": preset.name,
-            "data_hash": m.get("content_hash"), "town_hash": C.town_hash(towns),
-            "device": f"cpu: {cpu} x{os.cpu_count()}", "store_dtype": "float16",
-            "vae_sha256": vae_manifest.get("sha256"), **res.info}
-    stored = tr.params_as_stored(res.params, "float16")
-    path = ckpt.save_params(os.path.join(args.weights, f"{args.net}.msgpack"), stored, meta)
+    path = _save(args, args.net, res, net_cfg, preset, m, towns, vae_manifest)
     tr.plot_curves(log_path, os.path.join(args.weights, f"train_curves_{args.net}_cpu.png"))
     log(f"{args.net}: {res.info.get('steps')} steps, final loss {res.info.get('final_loss')}, "
         f"val {res.info.get('val_loss')} -> {path}")
+    return 0
+
+
+def _cpu_name() -> str:
+    import platform
+
+    try:
+        return next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
+    except Exception:
+        return platform.processor() or "cpu"
+
+
+def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
+    """`<weights>/<name>.msgpack` (float16) + its manifest (config, data and town hashes, device)."""
+    from vanderer_jax.data import collect as C
+    from vanderer_jax.train import checkpoint as ckpt
+    from vanderer_jax.train import trainers as tr
+
+    meta = {"net": args.net, "config": ckpt.config_dict(net_cfg), "preset": preset.name,
+            "data_hash": m.get("content_hash"), "town_hash": C.town_hash(towns),
+            "device": f"cpu: {_cpu_name()} x{os.cpu_count()}", "store_dtype": "float16",
+            "vae_sha256": vae_manifest.get("sha256"), **res.info, **(extra or {})}
+    return ckpt.save_params(os.path.join(args.weights, f"{name}.msgpack"), tr.params_as_stored(res.params, "float16"), meta)
+
+
+def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, tc, log_path, log, m, towns,
+                           vae_manifest) -> int:
+    """The base policy to `--steps`, then one fine-tune per town; every stage checkpointed and
+    resumed, its weights written once it is complete."""
+    from vanderer_jax.train import trainers as tr
+
+    def stage(name, steps, **kw):
+        ckpt_path = os.path.join(args.data, f"ckpt_{name}")
+        res = tr.train_policy_net("policy", train, val, lat_train, lat_val, preset.policy, vcfg.latent_shape,
+                                  steps=steps, deadline=deadline, ckpt_path=ckpt_path, log_path=log_path,
+                                  progress=args.progress, log=log, seed=args.seed, **kw)
+        done = res.info.get("steps", 0) >= steps
+        log(f"{name}: step {res.info.get('steps')} of {steps}, loss {res.info.get('final_loss')}, "
+            f"val {res.info.get('val_loss')}" + ("" if done else " (stopped by the budget; run again to resume)"))
+        return res, done
+
+    deadline = time.time() + args.budget_s
+    base, done = stage("policy", args.steps, tc=tc)
+    if not done:
+        return 3
+    _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest)
+    ft_steps = args.finetune_steps or max(1, args.steps // 25)
+    ft_tc = dataclasses.replace(tc, lr=tc.lr * tr.FINETUNE_LR_FRAC, warmup_frac=0.0)
+    for town in towns:
+        if time.time() >= deadline:
+            log(f"out of budget before the {town} fine-tune; run again to resume")
+            return 3
+        res, done = stage(f"policy_{town}", ft_steps, tc=ft_tc, init=base.params, town=town)
+        if not done:
+            return 3
+        _save(args, f"policy_{town}", res, preset.policy, preset, m, towns, vae_manifest,
+              {"town": town, "finetune": True, "base": "policy.msgpack"})
+    tr.plot_curves(log_path, os.path.join(args.weights, "train_curves_policy_cpu.png"))
     return 0
 
 

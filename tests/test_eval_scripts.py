@@ -124,16 +124,21 @@ def test_table1_paired_table_against_numpy():
     res.append({"run_id": RunSpec("vanderer", "town01", 7, None).run_id, "seed": 7,
                 "metrics": {"area_m2": 5000.0, "apl_m": 9.0}})
     out = table1.paired_table(res, [("random", None), ("vanderer", None), ("rnd", None)], towns)
-    d = np.array([van_area[k] - ref_area[k] for k in ref_area])
-    row = next(line for line in out.splitlines() if line.startswith("| VANDERER |"))
-    cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[1] == "6"
-    assert cells[2] == f"{d.mean():+.0f}"
-    assert cells[3] == f"{d.std(ddof=1) / np.sqrt(6):.0f}"
-    assert cells[5] == f"{int((d > 0).sum())}/6"
-    a = np.array([van_apl[k] - ref_apl[k] for k in ref_apl])
-    assert cells[6] == f"{a.mean():+.2f}" and cells[7] == f"{a.std(ddof=1) / np.sqrt(6):.2f}"
-    assert "| DP-RND | 0 | not run |" in out
+    def cells_of(town):
+        row = next(line for line in out.splitlines() if line.startswith(f"| VANDERER | {town} |"))
+        return [c.strip() for c in row.strip("|").split("|")][1:]
+
+    for town, keys in (("**pooled**", list(ref_area)), ("town02", [k for k in ref_area if k[0] == "town02"])):
+        d = np.array([van_area[k] - ref_area[k] for k in keys])
+        a = np.array([van_apl[k] - ref_apl[k] for k in keys])
+        cells, n = cells_of(town), len(keys)
+        assert cells[1] == str(n)
+        assert cells[2] == f"{d.mean():+.0f}"
+        assert cells[3] == f"{d.std(ddof=1) / np.sqrt(n):.0f}"
+        assert cells[4] == f"{100 * d.mean() / np.mean([ref_area[k] for k in keys]):+.1f} %"
+        assert cells[5] == f"{int((d > 0).sum())}/{n}"
+        assert cells[6] == f"{a.mean():+.2f}" and cells[7] == f"{a.std(ddof=1) / np.sqrt(n):.2f}"
+    assert "| DP-RND | town01 | 0 | not run |" in out
     assert "| NoMaD* |" not in out  # the reference row itself is not listed
 
 
