@@ -163,10 +163,11 @@ def _spawn_processes(args) -> None:
     n = args.processes
     clear_claims(runs_dir(args))
     cores = sorted(os.sched_getaffinity(0))
-    argv = [a for a in sys.argv if not a.startswith("--processes")]
-    if "--processes" in sys.argv:  # "--processes N" as two words
-        i = sys.argv.index("--processes")
-        argv = sys.argv[:i] + sys.argv[i + 2:]
+    argv, skip_next = [], False
+    for a in sys.argv:  # this command line without its --processes N / --processes=N
+        if not skip_next and not a.startswith("--processes"):
+            argv.append(a)
+        skip_next = a == "--processes"
     procs = []
     for i in range(n):
         cmd = [sys.executable, *argv, "--worker"]

@@ -106,6 +106,34 @@ def from_runs(args):
     write_text(result_file(args, "curiosity_correlation", "md"), "\n".join(lines) + "\n")
 
 
+class Pooled:
+    """The three correlations of one town, pooled over its seeds' raw arrays."""
+
+    def __init__(self):
+        self.execd, self.pooled, self.within = ([], []), ([], []), []
+
+    def add(self, vcm_novelty, geometric_novelty, guided, executed_vcm_novelty, executed_geometric_novelty, **_):
+        n, g = vcm_novelty, geometric_novelty
+        ok = np.isfinite(n)  # unscored candidates (a shut variance gate) read -inf
+        self.pooled[0].append(n[ok])
+        self.pooled[1].append(g[ok])
+        ex = guided & np.isfinite(executed_vcm_novelty)
+        self.execd[0].append(executed_vcm_novelty[ex])
+        self.execd[1].append(executed_geometric_novelty[ex])
+        self.within += [spearman(n[i][ok[i]], g[i][ok[i]]) for i in range(len(n))
+                        if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0]
+
+    def row(self, town: str) -> str:
+        if not self.pooled[0]:
+            return f"| {town} | not run | | |"
+        cells = []
+        for a, b in (self.execd, self.pooled):
+            a, b = np.concatenate(a), np.concatenate(b)
+            cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
+        cells.append(f"{np.mean(self.within):+.3f} ({len(self.within)} calls)" if self.within else "n/a")
+        return f"| {town} | " + " | ".join(cells) + " |"
+
+
 if __name__ == "__main__":
     p = parser(__doc__)
     p.add_argument("--cost", default=None)
@@ -127,31 +155,14 @@ if __name__ == "__main__":
              "| town | executed plan | all candidates, pooled | within a call (mean) |", "|---|---|---|---|"]
     for town in args.towns.split(","):
         seeds = [int(s) for s in args.seeds.split(",")]
+        stats = Pooled()
         if args.report_only:  # from the raw arrays of an earlier run; nothing is run
-            execd, pooled, within = ([], []), ([], []), []
             for seed in seeds:
                 path = os.path.join(raw_dir, f"{town}_s{seed}.npz")
-                if not os.path.exists(path):
-                    continue
-                z = np.load(path)
-                n, g = z["vcm_novelty"], z["geometric_novelty"]
-                ok = np.isfinite(n)
-                pooled[0].append(n[ok])
-                pooled[1].append(g[ok])
-                ex = z["guided"] & np.isfinite(z["executed_vcm_novelty"])
-                execd[0].append(z["executed_vcm_novelty"][ex])
-                execd[1].append(z["executed_geometric_novelty"][ex])
-                within += [spearman(n[i][ok[i]], g[i][ok[i]]) for i in range(len(n))
-                           if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0]
-            if not pooled[0]:
-                lines.append(f"| {town} | not run | | |")
-                continue
-            cells = []
-            for a, b in (execd, pooled):
-                a, b = np.concatenate(a), np.concatenate(b)
-                cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
-            cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
-            lines.append(f"| {town} | " + " | ".join(cells) + " |")
+                if os.path.exists(path):
+                    with np.load(path) as z:
+                        stats.add(**{k: z[k] for k in z.files})
+            lines.append(stats.row(town))
             continue
         cfg = get_preset(args.preset).replace(guidance={"strategy": "vanderer", "score_executed": True,
                                                         **({"cost": args.cost} if args.cost else {})},
@@ -161,34 +172,19 @@ if __name__ == "__main__":
         else:
             params, cfg, _ = pretrained.load_params(cfg, "vanderer", town=town, weights_dir=args.weights)
         env = make_env(town, cfg.env)
-        execd, pooled, within = ([], []), ([], []), []
         # one jitted function per town (built outside the seed loop, so it compiles once)
         fn = jax.jit(lambda prm, a, b: explore.run_episode(prm, cfg, env, b, args.calls or CALLS[town], reset_key=a))
         for seed in tqdm(seeds, desc=f"curiosity_correlation {town}", unit="seed"):
             rk, pk = seed_keys(seed)
             _, _, trace = fn(params, rk, pk)
-            g = geometric_novelty(trace, trace.start_pose)  # (calls, N)
-            n = np.asarray(trace.novelty)
-            chosen, guided = np.asarray(trace.chosen), np.asarray(trace.guided)
-            n_exec = np.asarray(trace.executed_novelty)  # (calls,)
-            g_exec = geometric_novelty(trace, trace.start_pose, np.asarray(trace.waypoints)[:, None])[:, 0]
+            raw = dict(vcm_novelty=np.asarray(trace.novelty),
+                       geometric_novelty=geometric_novelty(trace, trace.start_pose),  # (calls, N)
+                       chosen=np.asarray(trace.chosen), guided=np.asarray(trace.guided),
+                       executed_vcm_novelty=np.asarray(trace.executed_novelty),  # (calls,)
+                       executed_geometric_novelty=geometric_novelty(
+                           trace, trace.start_pose, np.asarray(trace.waypoints)[:, None])[:, 0])
             os.makedirs(raw_dir, exist_ok=True)
-            np.savez(os.path.join(raw_dir, f"{town}_s{seed}.npz"), vcm_novelty=n, geometric_novelty=g,
-                     chosen=chosen, guided=guided, executed_vcm_novelty=n_exec,
-                     executed_geometric_novelty=g_exec)
-            ok = np.isfinite(n)
-            pooled[0].append(n[ok])
-            pooled[1].append(g[ok])
-            ex = guided & np.isfinite(n_exec)
-            execd[0].append(n_exec[ex])
-            execd[1].append(g_exec[ex])
-            for i in range(len(n)):
-                if ok[i].sum() >= 3 and np.ptp(n[i][ok[i]]) > 0 and np.ptp(g[i][ok[i]]) > 0:
-                    within.append(spearman(n[i][ok[i]], g[i][ok[i]]))
-        cells = []
-        for a, b in (execd, pooled):
-            a, b = np.concatenate(a), np.concatenate(b)
-            cells.append(f"{spearman(a, b):+.3f} ({len(a)})" if len(a) > 2 else "n/a")
-        cells.append(f"{np.mean(within):+.3f} ({len(within)} calls)" if within else "n/a")
-        lines.append(f"| {town} | " + " | ".join(cells) + " |")
+            np.savez(os.path.join(raw_dir, f"{town}_s{seed}.npz"), **raw)
+            stats.add(**raw)
+        lines.append(stats.row(town))
     write_text(result_file(args, "curiosity_correlation", "md"), "\n".join(lines) + "\n")
