@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -233,9 +234,12 @@ def sweep(args, methods: list[tuple[str, str | None]]):
             for town in towns:
                 calls, distance = run_length(args, town)
                 for m, c in methods:
+                    began = time.strftime("%Y-%m-%d %H:%M:%S")
                     for r in run_sweep([RunSpec(m, town, s, c)], cfg, runs_dir(args), calls, force=args.force,
                                        weights_dir=args.weights, random_init=args.random_init,
                                        distance_m=distance, runs_per_batch=1, claim=True, progress=False):
+                        if r["date"] < began:
+                            continue  # finished earlier, or by the other process
                         mt = r["metrics"]
                         print(f"[pid {os.getpid()}] {r['run_id']}: {mt['area_m2']:.0f} m^2, "
                               f"{mt['path_length_m']:.0f} m in {mt['policy_calls']:.0f} calls, "
