@@ -54,16 +54,10 @@ def paired_table(results, methods, towns, ref=("random", None)):
     for m, c in methods:
         if (m, c) == ref:
             continue
-        pooled = []
-        for t in [*towns, "pooled"]:
-            if t == "pooled":
-                pairs = pooled
-                if len(towns) < 2:
-                    continue
-            else:
-                pairs = [(r["metrics"], refs[(t, r["seed"])]) for r in group(results, m, c, t)
-                         if (t, r["seed"]) in refs]
-                pooled += pairs
+        by_town = {t: [(r["metrics"], refs[(t, r["seed"])]) for r in group(results, m, c, t)
+                       if (t, r["seed"]) in refs] for t in towns}
+        rows = list(by_town.items()) + ([("pooled", sum(by_town.values(), []))] if len(towns) > 1 else [])
+        for t, pairs in rows:
             if not pairs:
                 lines.append(f"| {label(m, c)} | {t} | 0 | not run | | | | | |")
                 continue
