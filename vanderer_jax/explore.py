@@ -103,8 +103,8 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
     the metrics stay. `num_calls` is then the cap: a run that has not reached the budget by then
     ends there. The idle calls are computed and discarded (a select), unless `skip_idle`: then a
     `lax.cond` skips them, for a run that is not vmapped (under vmap a cond computes both
-    branches anyway, and JAX's custom_vmap, the renderer's batching rule, cannot sit inside a
-    vmapped cond).
+    branches anyway, and JAX's cond batching broadcasts the branch constants, which the
+    renderer's custom_vmap inside `env.step` rejects).
 
     Returns (final env state, final memory, EpisodeTrace).
     """

@@ -600,14 +600,9 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
             # The variance gate (the paper: guidance only when the candidates differ enough) is a
             # real branch: a run that is not vmapped skips the world model and the matching when
             # the gate is shut (under vmap lax.cond runs both branches and selects).
-            # oracle_wm renders inside its score, and the renderer's batching rule (custom_vmap)
-            # cannot sit inside a vmapped cond: its gate stays a select.
             spread_ok = candidate_spread(cands) >= g.variance_threshold
-            unscored = jnp.full((n,), -jnp.inf, jnp.float32)
-            if strategy == "oracle_wm":
-                scores = jnp.where(spread_ok, evaluate(cands, k_e), unscored)
-            else:
-                scores = jax.lax.cond(spread_ok, lambda: evaluate(cands, k_e), lambda: unscored)
+            scores = jax.lax.cond(spread_ok, lambda: evaluate(cands, k_e),
+                                  lambda: jnp.full((n,), -jnp.inf, jnp.float32))
             nonfinite = jnp.any(jnp.isnan(scores))
             known = jnp.any(jnp.isfinite(scores))  # +inf everywhere = empty database
             guided = known & ~nonfinite & spread_ok

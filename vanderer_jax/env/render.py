@@ -272,7 +272,10 @@ def _batched(impl, cfg: EnvConfig, cull: bool):
             def step(xs):
                 it = iter(xs)
                 full = [next(it) if b else x for x, b in zip(leaves, flags)]
-                return f(*jax.tree.unflatten(tree, full))  # f again: nested vmaps still work
+                # `one`, not `f`: a custom_vmap call here would capture the unbatched leaves of
+                # this trace as constants, which JAX rejects when the rule runs inside a vmapped
+                # lax.cond (an outer vmap of this body is then a plain vmap)
+                return one(*jax.tree.unflatten(tree, full))
 
             out = jax.lax.map(step, batched)
         return out, jax.tree.map(lambda _: True, out)
