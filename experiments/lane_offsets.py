@@ -18,6 +18,11 @@ keeps 1.75 - 0.9 - offset - 1.2 |sin(heading error)| metres to the curb: 0.85 m 
 0.10 m at +0.75 m; 'gap<0.25' is the share of rightmost-lane samples closer than 0.25 m.
 
     python experiments/lane_offsets.py --runs experiments/results/runs_cpu_300_ddim --methods random,vanderer
+
+`--expert` adds the expert's own drives (data/expert.py, the driver that collected the training
+data) as the row 'expert': from the start pose of every run of the first method, as many policy
+calls as that run, its simulation-step positions read from the env after every call. If the
+expert sits on the lane centre and the policy does not, the policy learned the offset itself.
 """
 
 from __future__ import annotations
@@ -34,7 +39,10 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 sys.path.insert(0, HERE)
-os.environ.setdefault("JAX_PLATFORMS", "cpu")  # _common imports jax; nothing here runs it
+os.environ.setdefault("JAX_PLATFORMS", "cpu")  # _common imports jax; only --expert runs it
+
+import jax  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from _junctions import write_results  # noqa: E402
 from junction_passes import CLASSES, DISC_MARGIN_M, arclength, passes  # noqa: E402
@@ -152,6 +160,34 @@ def row(method, town, st):
             f"| {st['abs_err_gt_10deg']:.3f} | {f(st['curb_gap_median'])} | {st['curb_gap_lt_025']:.3f} |")
 
 
+def expert_paths(starts: list[tuple[str, np.ndarray, int]], preset: str = "cpu") -> list[np.ndarray]:
+    """The expert's simulation-step positions (1 + calls * substeps, 2) from every (town, start pose,
+    calls): one batch over all towns, one call per jitted scan so that the env's per-substep
+    positions can be read after every call."""
+    from vanderer_jax.config import get_preset
+    from vanderer_jax.data import collect, expert
+    from vanderer_jax.data.planner import RoadGraph
+
+    env_cfg = get_preset(preset).env
+    names = sorted({t for t, _, _ in starts})
+    env = collect.make_env(names, env_cfg)
+    objs = [towns.get_town(t) for t in names]
+    ecfg = expert.ExpertConfig()
+    calls = max(c for _, _, c in starts)
+    tidx = np.array([names.index(t) for t, _, _ in starts], np.int32)
+    poses = np.stack([p for _, p, _ in starts]).astype(np.float32)
+    routes = expert.plan_routes(objs, [RoadGraph.from_town(o) for o in objs], tidx, poses,
+                                expert.route_length_needed(calls, env_cfg, ecfg), np.random.default_rng(0), ecfg)
+    fs = expert.init_follow(expert.reset_at_batch(env, jax.numpy.asarray(poses), jax.numpy.asarray(tidx)))
+    path = [poses[:, None, :2]]
+    for _ in tqdm(range(calls), desc="expert drives", unit="call"):
+        fs, _rec = expert.follow_jit(env, routes, fs, 1, ecfg)
+        path.append(np.asarray(fs.env_state.info["substep_xy"]))
+    path = np.concatenate(path, axis=1).astype(np.float64)
+    sub = env_cfg.substeps
+    return [path[b, :1 + c * sub] for b, (_, _, c) in enumerate(starts)]
+
+
 def _self_check():
     """A straight lane along +x: points 1 m to its right (y = -1) read +1.0; driving against the
     lane finds no lane; a 10-degree right turn reads +10. Start poses (on lane centres) read 0."""
@@ -176,6 +212,8 @@ def main(argv=None):
     p.add_argument("--runs", default=os.path.join(HERE, "results", "runs_cpu_300_ddim"),
                    help="sweep folder of per-run JSON files")
     p.add_argument("--methods", default="random,vanderer", help="run_id prefixes (method[_cost])")
+    p.add_argument("--expert", action="store_true",
+                   help="add the expert's drives from the first method's start poses (row 'expert')")
     args = p.parse_args(argv)
     _self_check()
     from _common import unpack_runs
@@ -185,21 +223,28 @@ def main(argv=None):
     lanes = {}
     tables = {"open road": [], "approach (last 30 m before a junction)": [], "approach by exit taken": []}
     payload = {"runs": folder, "methods": {}}
+    tracks: dict[str, list] = {}  # method -> [(town, start pose, calls, positions)]
     for method in [m for m in args.methods.split(",") if m]:
-        by_town: dict[str, list] = {}
         for f in sorted(glob.glob(os.path.join(args.runs, f"{method}_town0*_s*.json"))):
             with open(f) as fh:
                 res = json.load(fh)
             if not res.get("trace") or res.get("method") != method.split("_")[0]:
                 continue
-            town = towns.get_town(res["town"])
+            start = np.asarray(res["trace"]["start_pose"], np.float64)
+            pos = np.asarray(res["trace"]["positions"], np.float64)
+            tracks.setdefault(method, []).append((res["town"], start, len(pos) // res["config"]["env"]["substeps"],
+                                                  np.concatenate([start[None, :2], pos])))
+    if args.expert and tracks:
+        first = next(iter(tracks.values()))
+        paths = expert_paths([(t, s, c) for t, s, c, _ in first])
+        tracks["expert"] = [(t, s, c, xy) for (t, s, c, _), xy in zip(first, paths)]
+    for method, runs in tracks.items():
+        by_town: dict[str, list] = {}
+        for town_name, _, _, xy in runs:
+            town = towns.get_town(town_name)
             if town.name not in lanes:
                 lanes[town.name] = lane_points(town)
-            xy = np.asarray(res["trace"]["positions"], np.float64)
-            xy = np.concatenate([np.asarray(res["trace"]["start_pose"][:2])[None], xy])
             by_town.setdefault(town.name, []).append(run_samples(xy, town, lanes[town.name]))
-        if not by_town:
-            continue
         out = payload["methods"][method] = {"runs": {t: len(v) for t, v in by_town.items()}}
         for town in sorted(by_town) + ["pooled"]:
             r = concat(sum(by_town.values(), []) if town == "pooled" else by_town[town])
@@ -216,7 +261,7 @@ def main(argv=None):
     if not payload["methods"]:
         raise SystemExit(f"no runs in {args.runs} for {args.methods}")
     lines = [f"# Lateral offsets from the lane centre in `{folder}`", "",
-             f"`python experiments/lane_offsets.py --runs {os.path.relpath(args.runs)} --methods {args.methods}`", "",
+             f"`python experiments/lane_offsets.py --runs {os.path.relpath(args.runs)} --methods {args.methods}{' --expert' * args.expert}`", "",
              f"Every simulation-step position farther than node_radius + {DISC_MARGIN_M:.0f} m from every node, "
              f"matched to the nearest lane centre point (lanes at {LANE_STEP_M} m) among lanes within "
              f"{MATCH_DEG:.0f} deg of the car's heading. Offsets in metres, + = right of the lane centre in the "
