@@ -39,6 +39,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="data/cpu_collect", help="collected data folder (resumable)")
     p.add_argument("--frames", type=int, default=15000)
     p.add_argument("--batch", type=int, default=64, help="cars driven at once while collecting")
+    p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
+                   help="noise injection while collecting: std (m) of the expert's sideways route shift")
     p.add_argument("--batch-size", type=int, default=64, help="training batch size")
     p.add_argument("--budget-s", type=float, default=1500.0, help="training wall-clock budget")
     p.add_argument("--weights", default=os.path.join(ROOT, "vanderer_jax", "weights"))
@@ -53,6 +55,7 @@ def main(argv=None) -> int:
     from vanderer_jax import weights as W
     from vanderer_jax.config import get_preset
     from vanderer_jax.data import collect as C
+    from vanderer_jax.data import expert
     from vanderer_jax.data import dataset as ds
     from vanderer_jax.env.towns import TOWN_NAMES
     from vanderer_jax.train import checkpoint as ckpt
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
     preset = get_preset(args.preset)
     towns = list(TOWN_NAMES)
     m = C.collect(args.data, towns, args.frames, preset.env, batch=args.batch, seed=args.seed,
-                  progress=args.progress, log=log)
+                  progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
     log(f"collect: {m['frames']} frames")
     train = ds.load_expert_data(args.data, split="train")
     val = ds.load_expert_data(args.data, split="val")

@@ -76,6 +76,8 @@ def parse(argv=None):
     p.add_argument("--batch", type=int, default=256, help="cars driven at once")
     p.add_argument("--calls", type=int, default=240, help="policy calls per drive")
     p.add_argument("--chunk-calls", type=int, default=50)
+    p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
+                   help="noise injection while collecting: std (m) of the expert's sideways route shift")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
     p.add_argument("--share", action="append", default=[], metavar="STAGE=W",
@@ -217,6 +219,7 @@ def main_train(args) -> int:
 
     from vanderer_jax.config import get_preset
     from vanderer_jax.data import collect as col
+    from vanderer_jax.data import expert
     from vanderer_jax.data import dataset as ds
     from vanderer_jax.train import trainers as tr
     from vanderer_jax.train.checkpoint import config_dict
@@ -266,7 +269,8 @@ def main_train(args) -> int:
     # ---------------------------------------------------------------- 1. data
     # one folder per collection setting: a rerun on a warm machine resumes its own collection
     data_dir = args.data or os.path.join(
-        args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}")
+        args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}"
+                   f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}")
     if "collect" in plan:
         t = time.time()
         b = run.budget("collect", remaining("collect"))
@@ -275,7 +279,8 @@ def main_train(args) -> int:
         env_cfg = dataclasses.replace(preset.env, image_size=preset.vae.image_size)
         m = col.collect(data_dir, towns, args.frames, env_cfg, batch=args.batch, calls=args.calls,
                         seed=args.seed, chunk_calls=args.chunk_calls, compress=False, deadline=t + b,
-                        progress=args.progress, log=log)
+                        progress=args.progress, log=log,
+                        ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
         dt = time.time() - t
         run.manifest["stages"]["collect"] = {"s": round(dt, 2), "frames": m["frames"], "drives": m["drives"],
                                              "per_town": m.get("per_town"), "last_run": m.get("last_run"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -153,6 +154,44 @@ def test_expert_follows_lanes_with_the_kinematic_env():
         dev = np.min(np.linalg.norm(pts[None] - pose[:, b, None, :2], axis=-1), axis=1)
         assert dev.max() < 1.0
         assert not any(_footprint_collides(tw[tix[b]], pose[:, b]))
+
+
+def test_lateral_noise_is_a_clipped_ou_process_starting_on_the_centre():
+    ec = expert.ExpertConfig(lateral_noise_m=0.4, lateral_noise_length_m=20.0, lateral_noise_max_m=10.0)
+    x = expert.lateral_noise(400_000, ec, np.random.default_rng(0))
+    assert x[0] == 0.0
+    assert np.std(x) == pytest.approx(0.4, rel=0.05)
+    lag = int(20.0 / ec.resolution)  # one correlation length: autocorrelation e^-1
+    assert np.corrcoef(x[:-lag], x[lag:])[0, 1] == pytest.approx(np.exp(-1.0), abs=0.03)
+    clipped = expert.lateral_noise(10_000, dataclasses.replace(ec, lateral_noise_max_m=0.3), np.random.default_rng(0))
+    assert np.abs(clipped).max() == pytest.approx(0.3)
+    # a straight route along +x shifted by +1 (right of travel) lies on y = -1
+    line = np.stack([np.linspace(0, 10, 21), np.zeros(21)], 1)
+    np.testing.assert_allclose(expert.shift_sideways(line, np.ones(21)), line + [0.0, -1.0], atol=1e-12)
+
+
+def test_noise_injected_expert_drives_off_the_centre_and_back():
+    """The clean expert sits on the lane centres; with lateral noise the car holds off-centre
+    offsets of about the noise's size, stays within its bound (+ tracking slack) and collides
+    nowhere."""
+    cfg = EnvConfig(image_size=8)
+    env = KinematicEnv(["town03"], cfg)
+    town = towns.get_town("town03")
+    lanes = np.concatenate([towns._resample(np.asarray(p, np.float64), 0.25) for p in town.lane_polylines])
+    nodes = np.asarray(town.node_radius)
+    poses = expert.start_poses(town, 5, 4)
+    offsets = {}
+    for sigma in (0.0, 0.4):
+        ec = expert.ExpertConfig(lateral_noise_m=sigma, lateral_noise_length_m=15.0)
+        _, pose, alive, _ = expert.drive_batch(env, [town], np.zeros(4, np.int32), poses, 40, ec,
+                                               np.random.default_rng(1), chunk_calls=20)
+        assert alive.all()
+        xy = pose[5:, :, :2].reshape(-1, 2)
+        open_road = np.all(np.linalg.norm(xy[:, None] - np.asarray(town.nodes)[None], axis=-1) > nodes + 2.0, axis=1)
+        offsets[sigma] = np.min(np.linalg.norm(xy[open_road][:, None] - lanes[None], axis=-1), axis=1)
+        assert not any(_footprint_collides(town, pose.reshape(-1, 3)))
+    assert np.median(offsets[0.0]) < 0.05
+    assert np.median(offsets[0.4]) > 0.12 and offsets[0.4].max() < ec.lateral_noise_max_m + 0.3
 
 
 def test_good_prefix_and_cut_drives():

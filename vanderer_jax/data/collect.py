@@ -200,6 +200,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calls", type=int, default=250, help="policy calls per drive")
     p.add_argument("--chunk-calls", type=int, default=50, help="calls per compiled scan")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
+                   help="noise injection: std (m) of the expert's smooth sideways shift of its route (0: none)")
     p.add_argument("--no-compress", action="store_true", help="write uncompressed shards (faster, larger)")
     p.add_argument("--quiet", action="store_true")
 
@@ -209,7 +211,8 @@ def run(args) -> int:
     env_cfg = EnvConfig(image_size=args.image_size)
     t0 = time.time()
     m = collect(args.out, towns, args.frames, env_cfg, batch=args.batch, calls=args.calls, seed=args.seed,
-                chunk_calls=args.chunk_calls, compress=not args.no_compress, progress=not args.quiet)
+                chunk_calls=args.chunk_calls, compress=not args.no_compress, progress=not args.quiet,
+                ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
     dt = time.time() - t0
     for t, v in sorted(m.get("per_town", {}).items()):
         print(f"{t}: {v['frames']} frames in {v['drives']} drives ({v['shards']} shards)")

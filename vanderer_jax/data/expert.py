@@ -47,6 +47,14 @@ class ExpertConfig:
     cut_before: int = 3  # calls dropped before a drive's first bad call
     min_drive: int = 12  # shortest kept drive (context 4 + horizon 8)
     route_margin: float = 1.3  # route length = margin x calls x max expected distance per call
+    # Noise injection (DART, Laskey et al. 2017): the followed route is shifted sideways by a
+    # smooth random offset (an Ornstein-Uhlenbeck process in arc length, std `lateral_noise_m`,
+    # correlation length `lateral_noise_length_m`, clipped to +-`lateral_noise_max_m`), so the
+    # data holds off-centre states and the drives back towards the centre from them. The labels
+    # are the car's future poses, so they show the return. 0 = the clean lane-centre expert.
+    lateral_noise_m: float = 0.0
+    lateral_noise_length_m: float = 30.0
+    lateral_noise_max_m: float = 0.6
 
     def __post_init__(self):
         for n in ("horizon", "waypoint_spacing", "resolution", "min_route", "max_route",
@@ -59,6 +67,10 @@ class ExpertConfig:
                              f"of resolution={self.resolution}")
         if self.min_route > self.max_route:
             raise ValueError("ExpertConfig.min_route must be <= max_route")
+        if not (self.lateral_noise_m >= 0 and self.lateral_noise_max_m >= 0 and self.lateral_noise_length_m > 0):
+            raise ValueError("ExpertConfig: lateral_noise_m and lateral_noise_max_m must be >= 0 and "
+                             f"lateral_noise_length_m > 0, got {self.lateral_noise_m}, {self.lateral_noise_max_m}, "
+                             f"{self.lateral_noise_length_m}")
 
     @property
     def index_step(self) -> int:
@@ -111,7 +123,29 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
     poly = poly[j:]
     if poly.shape[0] < 2:
         raise ValueError("plan_route: degenerate route")
-    return planner.resample_polyline(poly, cfg.resolution).astype(np.float32)
+    poly = planner.resample_polyline(poly, cfg.resolution)
+    if cfg.lateral_noise_m > 0:
+        poly = planner.resample_polyline(shift_sideways(poly, lateral_noise(len(poly), cfg, rng)), cfg.resolution)
+    return poly.astype(np.float32)
+
+
+def lateral_noise(n: int, cfg: ExpertConfig, rng: np.random.Generator) -> np.ndarray:
+    """(n,) lateral offsets for a route sampled every `cfg.resolution` m: an Ornstein-Uhlenbeck
+    process in arc length, 0 at the start (the car starts on the lane centre), stationary std
+    `lateral_noise_m`, correlation length `lateral_noise_length_m`, clipped to the max."""
+    a = np.exp(-cfg.resolution / cfg.lateral_noise_length_m)
+    kicks = rng.standard_normal(n) * cfg.lateral_noise_m * np.sqrt(1.0 - a * a)
+    x = np.zeros(n)
+    for i in range(1, n):
+        x[i] = a * x[i - 1] + kicks[i]
+    return np.clip(x, -cfg.lateral_noise_max_m, cfg.lateral_noise_max_m)
+
+
+def shift_sideways(poly: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """`poly` (n, 2) moved `offset` (n,) metres along its right normal (+ = right of travel)."""
+    t = np.gradient(poly, axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    return poly + offset[:, None] * np.stack([t[:, 1], -t[:, 0]], 1)
 
 
 def graph_arc_length(graph: planner.RoadGraph, u: int, v: int) -> float:
