@@ -41,7 +41,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="cars driven at once while collecting")
     p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
                    help="noise injection while collecting: std (m) of the expert's sideways route shift")
-    p.add_argument("--batch-size", type=int, default=64, help="training batch size")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="training batch size (default: the net's, trainers.DEFAULTS: 256 for the policy)")
     p.add_argument("--budget-s", type=float, default=1500.0, help="training wall-clock budget")
     p.add_argument("--weights", default=os.path.join(ROOT, "vanderer_jax", "weights"))
     p.add_argument("--seed", type=int, default=1)
@@ -76,7 +77,8 @@ def main(argv=None) -> int:
     vae_params, vae_manifest = W.load_weights("vae", tmpl.vae, weights_dir=args.weights)
     vcfg = dataclasses.replace(preset.vae, scale_factor=float(vae_manifest["scale_factor"]))
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)
-    tc = dataclasses.replace(tr.DEFAULTS[args.net], batch_size=args.batch_size, seed=args.seed)
+    tc = dataclasses.replace(tr.DEFAULTS[args.net], batch_size=args.batch_size or tr.DEFAULTS[args.net].batch_size,
+                             seed=args.seed)
     log_path = os.path.join(args.data, f"train_{args.net}.jsonl")
     if args.net in ("world_model", "policy"):
         # the latents are kept beside the data (per VAE and data hash): a resumed run skips encoding
