@@ -11,6 +11,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
+from vanderer_jax import strategies  # noqa: E402
 from vanderer_jax.config import get_preset  # noqa: E402
 from vanderer_jax.sweep import RunSpec, run_sweep  # noqa: E402
 
@@ -27,13 +28,6 @@ CALLS = {t: int(np.ceil(d / SLOWEST_M_PER_CALL)) for t, d in DISTANCE_M.items()}
 # Start poses: 10 per town, the same for every method (a 13 % area effect needs ~35 pairs for
 # two standard errors at 300 calls).
 SEEDS = tuple(range(10))
-LABELS = {
-    "nomad": "NoMaD", "rnd": "DP-RND", "random": "NoMaD*", "greedy": "greedy (w/o guidance)",
-    "vanderer": "VANDERER", "no_frm": "w/o FRM", "no_dp": "w/o DP", "grad": "gradient guidance",
-    "vanderer_nomad": "VANDERER on NoMaD's policy (extra)",
-    "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
-    "oracle_path": "oracle unvisited path cells (diagnostic)",
-}
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -254,7 +248,7 @@ def sweep(args, methods: list[tuple[str, str | None]]):
 
 
 def label(method: str, cost: str | None) -> str:
-    base = LABELS.get(method, method)
+    base = strategies.label(method)
     return f"{base} [{cost} cost]" if cost else base
 
 

@@ -42,7 +42,6 @@ import functools
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 
@@ -58,6 +57,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from vanderer_jax import matching  # noqa: E402
 from vanderer_jax.config import COSTS, GuidanceConfig, Preset, cost_spec, get_preset, parse_cost_spec  # noqa: E402
+from vanderer_jax.machine import git_commit  # noqa: E402
 
 CATEGORIES = ("revisit", "turned", "other_lane", "opposite", "cross_street", "other_streets")
 LABELS = {"revisit": "same place & heading", "turned": "turned 10-20 deg", "other_lane": "other lane",
@@ -712,14 +712,6 @@ def scatter(res_towns: list[dict], costs, path_fmt: str, title: str = "") -> lis
         plt.close(fig)
         paths.append(p)
     return paths
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=HERE, capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except Exception:  # noqa: BLE001
-        return "unknown"
 
 
 def device_name() -> str:

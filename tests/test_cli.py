@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vanderer_jax import cli, explore_cli
+from vanderer_jax import cli, explore_cli, strategies
 from vanderer_jax.config import PRESETS, STRATEGIES, get_preset
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -50,10 +50,9 @@ def test_list_names_towns_methods_presets_and_which_ship_weights(capsys):
     lines = {ln.split()[0]: ln for ln in out.splitlines() if ln.startswith("  ")}
     for town in ("town01", "town02", "town03", "town04", "town05"):
         assert "m square" in lines[town]
-    assert set(explore_cli.METHOD_HELP) == set(STRATEGIES)
     for method in STRATEGIES:
         assert len(lines[method]) > len(method) + 20  # a description
-    for alias, target in explore_cli.METHOD_ALIASES.items():
+    for alias, target in strategies.ALIASES.items():
         assert alias in lines[target]
     assert set(PRESETS) <= set(lines)
     assert "no weights ship" not in lines["cpu"] and "weights ship" in lines["cpu"]

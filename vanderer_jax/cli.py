@@ -26,7 +26,6 @@ SUBCOMMANDS = {
     "explore": ("vanderer_jax.explore_cli", "explore a town with a policy and the shipped weights"),
     "collect": ("vanderer_jax.data.collect", "collect expert driving data (frames + poses) in the towns"),
     "train": ("vanderer_jax.train.cli", "train the VAE, the diffusion policies or the world model"),
-    "evaluate": ("vanderer_jax.evaluate_cli", "evaluate trained nets against held-out expert drives"),
     "show": ("vanderer_jax.env.show", "draw a town's top-down map (and an ego view) to a PNG"),
     "bench-kernels": ("vanderer_jax.bench_kernels", "time the jitted DDPM / matching / CEM kernels on this machine"),
     "list": ("vanderer_jax.list_cli", "list the towns, methods and presets (and which presets ship weights)"),

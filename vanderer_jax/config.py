@@ -14,20 +14,10 @@ import numbers
 from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
-STRATEGIES = (
-    "vanderer",  # CEM over the DP's initial noise, VCM novelty (ours)
-    "greedy",  # best VCM candidate of N, no CEM, no persistence
-    "random",  # NoMaD*: one DP sample, no guidance
-    "rnd",  # DP-RND: N candidates scored by online Random Network Distillation error
-    "no_frm",  # ablation: index-aligned per-patch L2 instead of reciprocal matching
-    "no_dp",  # ablation: Gaussian action candidates + CEM over actions
-    "nomad",  # NoMaD baseline: EfficientNet policy, first of 8 samples
-    "grad",  # gradient ascent on novelty w.r.t. the noise mean (differentiable variant)
-    "vanderer_nomad",  # extra: VANDERER's CEM + VCM over the NoMaD policy's initial noise
-    "oracle_wm",  # diagnostic: candidates' futures rendered by the simulator, not predicted
-    "oracle_novelty",  # diagnostic: candidates scored by true geometric novelty
-    "oracle_path",  # diagnostic upper bound: greedy on the not-yet-visited 4 m cells each path crosses
-)
+from vanderer_jax import strategies as _strategies
+
+# The strategies (vanderer_jax/strategies.py declares each: label, nets, the fields it reads)
+STRATEGIES = _strategies.NAMES
 
 # How the diffusion policies turn an initial noise x_T into actions (PolicyConfig / NoMaDConfig
 # `.sampler`): "ddim" is deterministic DDIM (eta = 0) over the trained epsilon-model, so x_T alone

@@ -27,37 +27,18 @@ import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
+from vanderer_jax import strategies
 from vanderer_jax.atomic import atomic_write_json
 from vanderer_jax.config import PRESETS, STRATEGIES, cost_spec, get_preset, parse_cost_spec
-from vanderer_jax.machine import cpu_name, machine_name
+from vanderer_jax.machine import cpu_name, git_commit, machine_name
 
 LAZY_JAX = True  # cli.main: this module imports JAX itself, after checking its arguments
-
-METHOD_ALIASES = {"nomad_star": "random", "dp_rnd": "rnd", "no_guidance": "greedy"}
-
-# One line per strategy (config.STRATEGIES; tests/test_cli.py checks that none is missing), for
-# `vanderer list`.
-METHOD_HELP = {
-    "vanderer": "VANDERER (ours): CEM over the diffusion policy's initial noise, scored by visual novelty (VCM)",
-    "greedy": "the best of N policy samples by visual novelty; no CEM, no persistence",
-    "random": "NoMaD*: one diffusion-policy sample per call, no guidance",
-    "rnd": "DP-RND: N policy samples scored by online Random Network Distillation error",
-    "no_frm": "ablation: VANDERER with index-aligned per-patch L2 instead of reciprocal matching",
-    "no_dp": "ablation: Gaussian action candidates and CEM over actions (no diffusion policy)",
-    "nomad": "NoMaD baseline: EfficientNet policy, the first of its samples",
-    "grad": "gradient ascent on visual novelty w.r.t. the noise mean (differentiable variant)",
-    "vanderer_nomad": "VANDERER's CEM + VCM over the NoMaD policy's initial noise",
-    "oracle_wm": "diagnostic: candidates' futures rendered by the simulator instead of predicted",
-    "oracle_novelty": "diagnostic: candidates scored by true geometric novelty",
-    "oracle_path": "diagnostic upper bound: greedy on the not-yet-visited 4 m cells each path crosses",
-}
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"  # as vanderer_jax.weights (which imports JAX)
 SHIPPED_NETS = ("vae", "policy", "world_model", "nomad")  # the base (not per-town) weight files
@@ -66,7 +47,7 @@ SHIPPED_NETS = ("vae", "policy", "world_model", "nomad")  # the base (not per-to
 def add_arguments(p):
     p.add_argument("--town", default="town01", help="town01 ... town05")
     p.add_argument("--method", default="vanderer",
-                   help=f"guidance strategy: {', '.join(STRATEGIES)} (aliases: {', '.join(METHOD_ALIASES)}); "
+                   help=f"guidance strategy: {', '.join(STRATEGIES)} (aliases: {', '.join(strategies.ALIASES)}); "
                         "`vanderer list` describes them")
     p.add_argument("--calls", type=int, default=300, help="policy calls (20 simulation steps each)")
     p.add_argument("--seed", type=int, default=0, help="start pose and sampling seed")
@@ -83,15 +64,6 @@ def add_arguments(p):
     p.add_argument("--video", action="store_true", help="also write video.mp4 (ego view beside the map)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-
-
-def git_commit() -> str:
-    try:
-        here = os.path.dirname(os.path.abspath(__file__))
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,7 +139,7 @@ def _remove_empty_tree(out: str) -> None:
 
 def check_args(args) -> str:
     """Refuse bad arguments with a ValueError (one line). Returns the strategy name."""
-    method = METHOD_ALIASES.get(args.method, args.method)
+    method = strategies.ALIASES.get(args.method, args.method)
     if method not in STRATEGIES:
         raise ValueError(f"unknown method {args.method!r}; choose one of {', '.join(STRATEGIES)}")
     from vanderer_jax.env import towns

@@ -67,12 +67,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from vanderer_jax import cem, matching, policy, world_model
+from vanderer_jax import cem, matching, policy, strategies, world_model
 from vanderer_jax.config import Preset
 from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
-
-ORACLES = ("oracle_wm", "oracle_novelty", "oracle_path")
 
 
 class GuidanceParams(NamedTuple):
@@ -452,7 +450,7 @@ def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, ke
                  env_state=None, score_fn=None):
     g = cfg.guidance
     strategy = g.strategy
-    if strategy in ORACLES and (env is None or env_state is None):
+    if strategies.REGISTRY[strategy].reads_env and (env is None or env_state is None):
         raise ValueError(f"strategy {strategy!r} is a privileged diagnostic: pass env= and env_state=")
     _check_step_inputs(cfg, frames, memory)
     n = _num_candidates(cfg)
@@ -679,7 +677,7 @@ def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, e
 
 
 def needs_env(cfg: Preset) -> bool:
-    return cfg.guidance.strategy in ORACLES
+    return strategies.REGISTRY[cfg.guidance.strategy].reads_env
 
 
 def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_only: bool = False) -> None:

@@ -38,18 +38,16 @@ def _table(rows, indent: str = "  ") -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vanderer_jax.config import PRESETS, STRATEGIES
+    from vanderer_jax import strategies
+    from vanderer_jax.config import PRESETS
     from vanderer_jax.env import towns
-    from vanderer_jax.explore_cli import METHOD_ALIASES, METHOD_HELP, shipped_presets
+    from vanderer_jax.explore_cli import shipped_presets
 
     rows = [(name, f"{towns.SPECS[name]().extent:g} m square; {TOWN_HELP.get(name, '')}") for name in towns.TOWN_NAMES]
     print("towns (--town):\n" + _table(rows))
 
-    aliases = {}
-    for alias, target in METHOD_ALIASES.items():
-        aliases.setdefault(target, []).append(alias)
-    rows = [(name, METHOD_HELP.get(name, "") + (f" (alias: {', '.join(aliases[name])})" if name in aliases else ""))
-            for name in STRATEGIES]
+    rows = [(s.name, s.help + (f" (alias: {', '.join(s.aliases)})" if s.aliases else ""))
+            for s in strategies.REGISTRY.values()]
     print("\nmethods (--method):\n" + _table(rows))
 
     shipped = shipped_presets()

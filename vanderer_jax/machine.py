@@ -1,9 +1,11 @@
-"""What machine a figure was measured on (printed with every benchmark and stored with every run)."""
+"""What machine and code a figure was measured on (printed with every benchmark and stored with
+every run)."""
 
 from __future__ import annotations
 
 import os
 import platform
+import subprocess
 
 
 def cpu_name() -> str:
@@ -40,3 +42,13 @@ def cpu_steal_s(stat_path: str = "/proc/stat") -> float | None:
         return int(fields[8]) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
+
+
+def git_commit() -> str:
+    """The checkout's HEAD commit ("unknown" outside a git checkout)."""
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"

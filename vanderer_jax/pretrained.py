@@ -14,33 +14,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vanderer_jax import policy, world_model
+from vanderer_jax import policy, strategies, world_model
 from vanderer_jax.config import Preset
 from vanderer_jax.guidance import GuidanceParams
 from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
-
-# Which nets each strategy needs (the VAE always).
-NEEDS = {
-    "vanderer": ("policy", "world_model"),
-    "no_frm": ("policy", "world_model"),
-    "greedy": ("policy", "world_model"),
-    "grad": ("policy", "world_model"),
-    "rnd": ("policy", "world_model"),
-    "no_dp": ("world_model",),
-    "random": ("policy",),
-    "nomad": ("nomad",),
-    "vanderer_nomad": ("nomad", "world_model"),
-    "oracle_wm": ("policy",),
-    "oracle_novelty": ("policy",),
-    "oracle_path": ("policy",),
-}
-
-
 def _needs(strategy: str | None) -> tuple[str, ...]:
     if strategy is None:
         return ("policy", "world_model", "nomad", "rnd")
-    return NEEDS[strategy] + (("rnd",) if strategy == "rnd" else ())
+    spec = strategies.REGISTRY[strategy]
+    return spec.nets + spec.random_nets
 
 
 def _init_params(cfg: Preset, key, need: tuple[str, ...]) -> GuidanceParams:
@@ -130,11 +113,11 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
     """
     from vanderer_jax import weights as W
 
-    if strategy not in NEEDS:
-        raise ValueError(f"unknown strategy {strategy!r}; choose one of {sorted(NEEDS)}")
+    if strategy not in strategies.REGISTRY:
+        raise ValueError(f"unknown strategy {strategy!r}; choose one of {sorted(strategies.NAMES)}")
     W.check_town(town)
     templates = param_templates(cfg, strategy)
-    if strategy == "rnd":  # DP-RND's target and initial predictor are random by design: real values
+    if "rnd" in strategies.REGISTRY[strategy].random_nets:  # random by design: real values
         target, predictor = rnd_net.init_rnd(jax.random.split(jax.random.key(0), 6)[4], cfg.vae.latent_shape)
         templates = templates._replace(rnd_target=target, rnd_predictor_init=predictor)
     manifests = {}
@@ -151,7 +134,7 @@ def load_params(cfg: Preset, strategy: str, town: str | None = None,
     scale = _vae_scale(W.read_manifest(vae_path, require_hash), vae_path)
     cfg = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, scale_factor=scale))
     vae = get("vae", templates.vae, cfg.vae, False)
-    need = NEEDS[strategy]
+    need = strategies.REGISTRY[strategy].nets
     out = templates._replace(vae=vae)
     if "policy" in need:
         out = out._replace(policy=get("policy", templates.policy, cfg.policy, True))

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vanderer_jax import distributed, explore, pretrained
+from vanderer_jax import distributed, explore, pretrained, strategies
 from vanderer_jax.atomic import TMP_SUFFIX, atomic_write_bytes, atomic_write_json, clean_stale_temps
 from vanderer_jax.config import Preset, cost_spec, parse_cost_spec
 
@@ -282,14 +282,11 @@ def _as_json(x):
 # Guidance fields that only the visual-curiosity score reads: a run of a strategy that scores no
 # visual novelty does not go stale when they change (e.g. a new default cost).
 VCM_FIELDS = ("cost", "top_k_fraction", "match_stride", "descriptor")
-_NO_VCM = ("nomad", "random", "oracle_novelty", "oracle_path", "rnd")
-# guidance fields that only one strategy reads (guidance.py): a change in them leaves the other
-# strategies' runs as they were (e.g. grad_vs_cem's matched grad_steps must not rerun VANDERER)
-STRATEGY_ONLY_FIELDS = {
-    "rnd_steps": ("rnd",), "rnd_lr": ("rnd",),
-    "grad_steps": ("grad",), "grad_lr": ("grad",), "soft_temperature": ("grad",),
-    "nomad_samples": ("nomad",), "visited_capacity": ("oracle_novelty",),
-}
+# guidance fields that only one strategy reads (strategies.Strategy.own_fields): a change in them
+# leaves the other strategies' runs as they were (e.g. grad_vs_cem's matched grad_steps must not
+# rerun VANDERER)
+STRATEGY_ONLY_FIELDS = {f: tuple(s.name for s in strategies.REGISTRY.values() if f in s.own_fields)
+                        for s0 in strategies.REGISTRY.values() for f in s0.own_fields}
 
 
 # fields that change how a run is computed, not what: equal results up to float re-association
@@ -326,7 +323,8 @@ def stale_reason(result: dict, config: dict, weights, num_calls: int,
     diff = [k for k in _config_diff(_as_json(result.get("config") or {}), _as_json(config))
             if k not in EXECUTION_ONLY_FIELDS]
     method = result.get("method")
-    if method in _NO_VCM:
+    spec = strategies.REGISTRY.get(method)
+    if spec is not None and not spec.vcm:
         diff = [k for k in diff if k not in {f"guidance.{f}" for f in VCM_FIELDS}]
     diff = [k for k in diff if not (k.startswith("guidance.") and method not in
                                     STRATEGY_ONLY_FIELDS.get(k[len("guidance."):], (method,)))]
@@ -439,8 +437,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
     from tqdm.auto import tqdm
 
     from vanderer_jax.env import make_env as default_make_env
-    from vanderer_jax.explore_cli import git_commit
-    from vanderer_jax.machine import machine_name
+    from vanderer_jax.machine import git_commit, machine_name
 
     if not isinstance(num_calls, (int, np.integer)) or isinstance(num_calls, bool) or num_calls < 1:
         raise ValueError(f"run_sweep: num_calls must be an int >= 1 (policy calls per run), got {num_calls!r}")

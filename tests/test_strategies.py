@@ -1,0 +1,55 @@
+"""The strategy registry: every consumer reads it, and what it declares is what the code does."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import pytest
+
+from vanderer_jax import pretrained, strategies, sweep
+from vanderer_jax.config import GuidanceConfig, get_preset
+
+
+def test_every_registered_strategy_is_a_valid_config_and_aliases_resolve():
+    for name in strategies.NAMES:
+        assert GuidanceConfig(strategy=name).strategy == name
+    assert strategies.get("nomad_star").name == "random" and strategies.get("dp_rnd").name == "rnd"
+    with pytest.raises(ValueError, match="unknown strategy 'vandrer'.*vanderer"):
+        strategies.get("vandrer")
+    with pytest.raises(ValueError, match="GuidanceConfig.strategy"):
+        GuidanceConfig(strategy="nomad_star")  # aliases are for the command line only
+
+
+def test_declarations_are_checked():
+    with pytest.raises(ValueError, match="unknown nets"):
+        strategies.Strategy("x", "X", "x", ("policy", "vae"), vcm=False)
+    fields = {f.name for f in dataclasses.fields(GuidanceConfig)}
+    for s in strategies.REGISTRY.values():
+        assert set(s.own_fields) <= fields, s.name
+
+
+def test_loaded_nets_are_the_declared_ones():
+    """random_params builds exactly the nets a strategy declares (the VAE always): a strategy that
+    declares no world model gets none, so its step cannot silently read one."""
+    cfg = get_preset("tiny")
+    for name in ("random", "no_dp", "nomad", "rnd", "vanderer"):
+        s = strategies.REGISTRY[name]
+        p = pretrained.param_templates(cfg.replace(guidance={"strategy": name}), name)
+        for net in strategies.NETS:
+            assert (getattr(p, net) is not None) == (net in s.nets), (name, net)
+        assert (p.rnd_target is not None) == ("rnd" in s.random_nets), name
+    jax.clear_caches()
+
+
+def test_runs_go_stale_only_on_fields_their_strategy_reads():
+    cfg = get_preset("tiny")
+    base = dataclasses.asdict(cfg)
+    for field, value in (("grad_steps", 99), ("cost", "aligned_l2")):
+        changed = dataclasses.asdict(cfg.replace(guidance={field: value}))
+        for name, s in strategies.REGISTRY.items():
+            res = {"weights": None, "policy_calls": 5, "distance_budget_m": None, "method": name,
+                   "config": base}
+            stale = sweep.stale_reason(res, changed, None, 5) is not None
+            reads = (field in s.own_fields) if field in sweep.STRATEGY_ONLY_FIELDS else s.vcm
+            assert stale == reads, (field, name)
