@@ -97,7 +97,7 @@ def drive_fn(cfg, env, num_calls: int):
 
         def call(carry, k):
             state, memory = carry
-            wp, memory, _ = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k)
+            wp, memory, _ = guidance.guided_step(params, cfg, state.obs["rgb"], memory, k)
             new = env.step(state, wp)
             return (new, memory), (state.info["pose"], wp, new.info["substep_pose"], new.info["substep_onset"])
 

@@ -148,7 +148,7 @@ def build_drive(cfg_by, env, calls: int):
 
             def call(carry, k):
                 state, memory = carry
-                wp, memory, _ = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k)
+                wp, memory, _ = guidance.guided_step(params, cfg, state.obs["rgb"], memory, k)
                 state = env.step(state, wp)
                 return (state, memory), state.info["pose"]
 

@@ -65,7 +65,7 @@ def test_oracle_strategies_run(setup, strategy):
     assert np.all(np.isfinite(np.asarray(trace.waypoints)))
     assert bool(np.asarray(trace.guided).any())  # the oracle knows the visited places from call 0
     with pytest.raises(ValueError, match="privileged"):
-        guidance._guided_step(params, cfg, None, memory, jax.random.key(0))
+        guidance.guided_step(params, cfg, None, memory, jax.random.key(0))
 
 
 def test_geometric_novelty_and_end_poses():

@@ -53,3 +53,32 @@ def test_runs_go_stale_only_on_fields_their_strategy_reads():
             stale = sweep.stale_reason(res, changed, None, 5) is not None
             reads = (field in s.own_fields) if field in sweep.STRATEGY_ONLY_FIELDS else s.vcm
             assert stale == reads, (field, name)
+
+
+def test_a_step_composed_from_the_blocks_runs_and_chooses_by_its_score():
+    """The README's "Adding a strategy" example: best-of-N with a scorer of one line executes the
+    candidate with the farthest end point, and every registered step resolves."""
+    import functools
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from vanderer_jax import guidance
+    from vanderer_jax.guidance import baselines
+
+    def end_distance(params, cfg, prep, memory, env=None, env_state=None, cost=None):
+        return (lambda waypoints, key: jnp.linalg.norm(waypoints[:, -1], axis=-1)), memory
+
+    farthest = jax.jit(functools.partial(baselines.best_of_n, scorer=end_distance), static_argnums=1)
+    cfg = get_preset("tiny").replace(guidance={"strategy": "greedy"})
+    params = pretrained.random_params(cfg, jax.random.key(0), "greedy")
+    memory = guidance.init_memory(params, cfg)
+    s = cfg.vae.image_size
+    frame = jax.random.randint(jax.random.key(1), (s, s, 3), 0, 256).astype(jnp.uint8)
+    wp, memory, info = farthest(params, cfg, frame, memory, jax.random.key(2))
+    dist = np.linalg.norm(np.asarray(info.candidates)[:, -1], axis=-1)
+    assert int(info.chosen) == int(np.argmax(dist)) and np.ptp(dist) > 0
+    np.testing.assert_array_equal(np.asarray(wp), np.asarray(info.candidates)[int(info.chosen)])
+    assert int(memory.calls) == 1 and bool(memory.valid[0])  # the blocks inserted the current view
+    for name in strategies.NAMES:
+        assert callable(guidance.step_function(name))

@@ -116,7 +116,7 @@ def run_episode(params: guidance.GuidanceParams, cfg: Preset, env, key, num_call
     def active_call(state, memory, k):
         oracle = dict(env=env, env_state=state) if guidance.needs_env(cfg) else {}
         # newest frame only: the older context latents are cached in memory.context
-        wp, memory, info = guidance._guided_step(params, cfg, state.obs["rgb"], memory, k, **oracle)
+        wp, memory, info = guidance.guided_step(params, cfg, state.obs["rgb"], memory, k, **oracle)
         state = env.step(state, wp)
         return (state, memory), _record(state, wp, info)
 
@@ -264,7 +264,7 @@ class Explorer:
             return ExplorerState(state, guidance.init_memory(params, cfg))
 
         def step(params, state, key):
-            wp, memory, info = guidance._guided_step(params, cfg, state.env_state.obs["rgb"], state.memory, key,
+            wp, memory, info = guidance.guided_step(params, cfg, state.env_state.obs["rgb"], state.memory, key,
                                                      env=env if oracle else None,
                                                      env_state=state.env_state if oracle else None)
             return ExplorerState(env.step(state.env_state, wp), memory), ExplorerInfo(wp, info)

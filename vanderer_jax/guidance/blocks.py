@@ -1,43 +1,10 @@
-"""One guided step of VANDERER and of every baseline / ablation, as ONE jitted pure function.
+"""The guided step's shared pieces: its pytrees (params, memory, per-call info), the building
+blocks every strategy composes (encode the context, propose candidates from noise, imagine their
+futures, score their novelty, insert into the database) and the input checks.
 
-`guided_step(params, cfg, frames, memory, key) -> (waypoints, memory, info)` does DESIGN.md
-section 1 steps 1-6: VAE encode of the context frames (or of the newest frame only, see below),
-context transformer, N initial noises from the persistent CEM distribution, the policy's sampler
-for all candidates, world-model rollout of all candidates, curiosity (VCM) novelty of the final
-predicted latents against the database, L CEM iterations with a variance gate, the executed
-sample, the database insert and the periodic reset.
-
-The sampler (`cfg.policy.sampler`) is deterministic DDIM by default: the initial noise x_T alone
-decides a candidate's plan, so the executed noise, drawn from the refitted distribution, goes
-through the same map as the candidates did and CEM moves the executed plan. With the literal
-"ddpm" sampler the per-step chain noise decides the mode at K = 10 (x_{K-1} = 0.155 x0_hat +
-0.031 x_T + 0.987 z), so CEM over x_T cannot steer it; it is kept for the literal comparison.
-
-The strategy (`cfg.guidance.strategy`, static) picks the baseline; all share this one function:
-
-  vanderer   CEM over the DP's initial noise, VCM novelty (ours)
-  no_frm     vanderer with index-aligned L2 instead of reciprocal matching (ablation)
-  greedy     N candidates from N(0, I), the most novel is executed; no CEM, no persistence
-  random     NoMaD*: one DP sample from N(0, I)
-  rnd        DP-RND: N candidates scored by Random Network Distillation error of their predicted
-             future; the predictor is trained online on the database inside the same jit
-  no_dp      Gaussian action candidates in normalised action space + CEM over actions
-  nomad      the EfficientNet NoMaD policy on raw frames, first of `nomad_samples` samples
-  grad       gradient ascent on a smooth novelty w.r.t. the noise mean, through DP, WM and VCM
-  vanderer_nomad  vanderer with NoMaD's policy (raw frames, EfficientNet) in place of ours: CEM
-             over NoMaD's initial noise; the world model and the VCM still work on VAE latents
-  oracle_wm  DIAGNOSTIC (privileged): as vanderer, but each candidate's future view is rendered by
-             the simulator at the candidate's planned end pose, then VAE-encoded
-  oracle_novelty  DIAGNOSTIC (privileged): as vanderer, but candidates are scored by geometric
-             novelty: distance of their true end point to the nearest visited position
-  oracle_path  DIAGNOSTIC upper bound (privileged): as greedy, but the executed candidate is the
-             one whose whole path crosses the most not-yet-visited coverage cells (the metric's own
-             4 m grid), so it maximises the area metric one plan ahead
-
-The oracles need the environment (static) and its state: `guided_step(..., env=env,
-env_state=state)`. They read the evaluation-only pose, so they are upper bounds, never methods.
-
-Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
+Each block is a pure function of arrays and the static config; `benchmarks/guidance_latency.py`
+times them one by one. The strategies' steps (`vanderer.py`, `baselines.py`, `gradient.py`) are
+written in terms of them.
 
 Faults (docs/failures.md). Frames must be uint8 and memory must fit the config (static checks
 at trace time: a one-line ValueError). A non-finite frame latent never enters the context or the
@@ -69,7 +36,6 @@ import optax
 
 from vanderer_jax import cem, matching, policy, strategies, world_model
 from vanderer_jax.config import Preset
-from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
 
 
@@ -270,10 +236,11 @@ def imagine_final_latents(params, cfg: Preset, latents, waypoints, key):
 
 
 def score_novelty(cfg: Preset, final_latents, memory: Memory, cost: str | None = None):
-    """VCM novelty of (N, h, w, c) against the database: (N,), +inf where nothing is known."""
+    """VCM novelty of (N, h, w, c) against the database: (N,), +inf where nothing is known.
+    `cost` overrides `cfg.guidance.cost` (the w/o FRM ablation scores with "aligned_l2")."""
     g = cfg.guidance
     h, w, _ = cfg.vae.latent_shape
-    cost = cost or ("aligned_l2" if g.strategy == "no_frm" else g.cost)
+    cost = cost or g.cost
     desc = functools.partial(matching.descriptors_for_cost, cost=cost, descriptor=g.descriptor)
     return matching.novelty(desc(final_latents), desc(memory.database), memory.valid, g.top_k(h * w),
                             cost=cost, stride=g.match_stride)
@@ -360,7 +327,7 @@ def geometric_novelty(points, visited, valid):
 
 
 # --------------------------------------------------------------------------------------------
-# the guided step
+# pieces of every step
 
 
 def _insert(memory: Memory, cfg: Preset, latent, ok=True) -> Memory:
@@ -385,26 +352,6 @@ def _insert(memory: Memory, cfg: Preset, latent, ok=True) -> Memory:
     return memory._replace(database=jnp.where(full, thin_db, db), valid=jnp.where(full, thin_valid, valid),
                            insert_at=jnp.where(full, half, nxt).astype(jnp.int32),
                            db_stride=jnp.where(full, 2 * stride, stride).astype(jnp.int32))
-
-
-def _train_rnd(params: GuidanceParams, cfg: Preset, memory: Memory) -> Memory:
-    """A few optax steps of the RND predictor on the valid database entries."""
-    opt = _rnd_optimizer(cfg)
-    w = memory.valid.astype(jnp.float32)
-
-    def loss_fn(pred):
-        err = rnd_net.rnd_error(params.rnd_target, pred, memory.database)
-        return jnp.sum(err * w) / jnp.maximum(jnp.sum(w), 1.0)
-
-    def one(carry, _):
-        pred, st = carry
-        grads = jax.grad(loss_fn)(pred)
-        upd, st = opt.update(grads, st, pred)
-        return (optax.apply_updates(pred, upd), st), None
-
-    (pred, st), _ = jax.lax.scan(one, (memory.rnd_predictor, memory.rnd_opt), None,
-                                 length=cfg.guidance.rnd_steps)
-    return memory._replace(rnd_predictor=pred, rnd_opt=st)
 
 
 def _safe_plan(wp):
@@ -446,238 +393,78 @@ def _check_step_inputs(cfg: Preset, frames, memory: Memory) -> None:
     validate_inputs(cfg, frames, memory, newest_only=frames.ndim == 3)
 
 
-def _guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,
-                 env_state=None, score_fn=None):
-    g = cfg.guidance
-    strategy = g.strategy
-    if strategies.REGISTRY[strategy].reads_env and (env is None or env_state is None):
-        raise ValueError(f"strategy {strategy!r} is a privileged diagnostic: pass env= and env_state=")
-    _check_step_inputs(cfg, frames, memory)
-    n = _num_candidates(cfg)
-    k_chain, k_iter, k_final, k_wm, k_final_chain = jax.random.split(key, 5)
-    dp = _denoiser_config(cfg)  # the policy whose noise is searched (ours, or NoMaD's)
-    h_steps = dp.horizon
+class StepKeys(NamedTuple):
+    """One call's random keys, split the same way for every strategy."""
 
-    if strategy == "nomad":
-        frames, memory = context_frames_raw(frames, memory)
-        c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
-        x_T = jax.random.normal(k_final, (n, cfg.nomad.horizon, 2))
-        chain = jax.random.normal(k_chain, (cfg.nomad.num_diffusion_steps, n, cfg.nomad.horizon, 2))
-        cands = nomad_noise_to_waypoints(params, cfg, c_t, x_T.reshape(n, -1), chain)
-        # the first sample is executed; if it is not finite, the first finite one, else a stop
-        row_ok = jnp.all(jnp.isfinite(cands.reshape(n, -1)), axis=1)
-        first = jnp.argmax(row_ok).astype(jnp.int32)  # 0 when sample 0 is finite (or none is)
-        wp, _ = _safe_plan(cands[first])
-        info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=cands,
-                        chosen=first, executed_novelty=jnp.array(jnp.nan),
-                        guided=jnp.array(False), nonfinite=~jnp.all(row_ok),
-                        spread=candidate_spread(cands), nonfinite_frame=jnp.array(False))
-        memory = memory._replace(calls=memory.calls + 1)
-        return wp, memory, info
+    chain: jax.Array  # the DDPM sampler's per-step noises of the candidates
+    iterate: jax.Array  # candidate noises (CEM iterations, best-of-N, gradient steps)
+    final: jax.Array  # the executed noise
+    imagine: jax.Array  # world-model rollouts
+    final_chain: jax.Array  # the DDPM chain of the executed noise
 
+
+def step_keys(key) -> StepKeys:
+    return StepKeys(*jax.random.split(key, 5))
+
+
+class Prepared(NamedTuple):
+    """What every strategy that plans from the context (all but the NoMaD baseline) starts from."""
+
+    latents: jax.Array  # (T+1, h, w, c) context latents, the current view last
+    c_t: Any  # the denoiser's context encoding (None for Gaussian action candidates)
+    frame_ok: jax.Array  # () bool: the newest frame's latent was finite
+    memory: Memory  # context cached, the current view inserted into the database
+
+
+def prepare(params: GuidanceParams, cfg: Preset, frames, memory: Memory) -> Prepared:
+    """Encode the context (newest frame only, or all), keep a non-finite frame out, encode the
+    denoiser's context and insert the current view into the database (it is "visited" from now on)."""
+    proposal = strategies.REGISTRY[cfg.guidance.strategy].proposal
     mem0 = memory
-    if strategy == "vanderer_nomad":
+    if proposal == "nomad":  # NoMaD's policy reads raw frames, the world model and VCM latents
         raw, m_raw = context_frames_raw(frames, memory._replace(context=memory.context[0]))
         latents, m_lat = context_latents(params, cfg, frames, memory._replace(context=memory.context[1]))
         memory = m_lat._replace(context=(m_raw.context, m_lat.context))
     else:
         latents, memory = context_latents(params, cfg, frames, memory)
-    latents, memory, frame_ok = _keep_finite_context(mem0, memory, latents, strategy)
+    latents, memory, frame_ok = _keep_finite_context(mem0, memory, latents, cfg.guidance.strategy)
     memory = _count_frame(memory, frame_ok)
-    if strategy == "vanderer_nomad":
+    if proposal == "nomad":
         c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, memory.context[0])
+    elif proposal == "policy":
+        c_t = policy.encode_context(params.policy, cfg.policy, latents)
     else:
-        c_t = policy.encode_context(params.policy, cfg.policy, latents) if strategy != "no_dp" else None
-    # the current view is "visited" from now on (unless its latent is not finite)
-    memory = _insert(memory, cfg, latents[-1], frame_ok)
-    if strategy == "oracle_novelty":
-        slot = memory.calls % g.visited_capacity
-        memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
-                                 visited_valid=memory.visited_valid.at[slot].set(True))
-    # The DDPM sampler's per-step noises, one chain per candidate slot (DDIM uses none).
+        c_t = None
+    return Prepared(latents, c_t, frame_ok, _insert(memory, cfg, latents[-1], frame_ok))
+
+
+def make_proposer(params: GuidanceParams, cfg: Preset, c_t, key_chain, n: int):
+    """`propose(flat (M, 2H), chain_noise=None) -> (M, H, 2)` waypoints: the strategy's map from
+    noise (or actions) to plans. The literal DDPM sampler draws one chain of per-step noises per
+    candidate slot from `key_chain`; a call with M < n candidates uses the first M (DDIM uses none)."""
+    proposal = strategies.REGISTRY[cfg.guidance.strategy].proposal
+    dp = _denoiser_config(cfg)
     literal_ddpm = dp.sampler == "ddpm"
-    chain = jax.random.normal(k_chain, (dp.num_diffusion_steps, n, h_steps, 2)) if literal_ddpm else None
+    chain = jax.random.normal(key_chain, (dp.num_diffusion_steps, n, dp.horizon, 2)) if literal_ddpm else None
 
     def propose(flat, chain_noise=None):
-        if strategy == "no_dp":
+        if proposal == "actions":
             return actions_to_waypoints(cfg, flat)
         if chain_noise is None and literal_ddpm:
             chain_noise = chain[:, : flat.shape[0]]
-        if strategy == "vanderer_nomad":
+        if proposal == "nomad":
             return nomad_noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
         return noise_to_waypoints(params, cfg, c_t, flat, chain_noise)
 
-    def evaluate(waypoints, k):
-        if score_fn is not None:  # an external score of the plans in place of imagine + VCM
-            return jnp.asarray(score_fn(waypoints), jnp.float32)
-        if strategy == "oracle_path":
-            return unvisited_cells_crossed(env_state.info["coverage"],
-                                           path_points(env_state.info["pose"], waypoints))
-        if strategy == "oracle_novelty":
-            ends = end_poses(env_state.info["pose"], waypoints)
-            return geometric_novelty(ends[:, :2], memory.visited, memory.visited_valid)
-        if strategy == "oracle_wm":
-            ends = end_poses(env_state.info["pose"], waypoints)
-            town = env_state.info["town"]
-            rgb = jax.vmap(lambda p: env.render_pose(town, p))(ends)
-            finals = encode_frames(params, cfg, rgb)
-        elif g.score_views == "all" and strategy != "rnd":
-            views = imagine_latents(params, cfg, latents, waypoints, k)  # (N, V, h, w, c)
-            n_, v_ = views.shape[:2]
-            nov = score_novelty(cfg, views.reshape(n_ * v_, *views.shape[2:]), memory).reshape(n_, v_)
-            ok = jnp.all(jnp.isfinite(views.reshape(n_, -1)), axis=1)
-            return jnp.where(ok, jnp.mean(nov, axis=1), jnp.nan)
-        else:
-            finals = imagine_final_latents(params, cfg, latents, waypoints, k)
-        if strategy == "rnd":
-            scores = rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals)
-        else:
-            scores = score_novelty(cfg, finals, memory)
-        # A non-finite prediction makes its score NaN whatever the cost would say of it.
-        ok = jnp.all(jnp.isfinite(finals.reshape(finals.shape[0], -1)), axis=1)
-        return jnp.where(ok, scores, jnp.nan)
-
-    base = cem.init(2 * h_steps)
-    if strategy == "random":
-        wp = propose(cem.sample(base, k_final, 1))
-        safe, bad = _safe_plan(wp[0])
-        info = StepInfo(novelty=jnp.full((n,), -jnp.inf), candidates=jnp.repeat(wp, n, 0),
-                        chosen=jnp.zeros((), jnp.int32), executed_novelty=jnp.array(jnp.nan),
-                        guided=jnp.array(False), nonfinite=bad | ~frame_ok,
-                        spread=jnp.zeros(()), nonfinite_frame=~frame_ok)
-        return safe, memory._replace(calls=memory.calls + 1), info
-
-    if strategy in ("greedy", "rnd", "oracle_path"):
-        flat = cem.sample(base, k_iter, n)
-        cands = propose(flat)
-        scores = evaluate(cands, k_wm)
-        finite = jnp.isfinite(scores)
-        nonfinite = jnp.any(jnp.isnan(scores))
-        best = jnp.argmax(jnp.where(finite, scores, -jnp.inf)).astype(jnp.int32)
-        any_finite = jnp.any(finite)
-        chosen = jnp.where(any_finite, best, 0)
-        if strategy == "rnd":
-            memory = _train_rnd(params, cfg, memory)
-        safe, bad = _safe_plan(cands[chosen])
-        info = StepInfo(novelty=scores, candidates=cands, chosen=chosen,
-                        executed_novelty=scores[chosen], guided=any_finite,
-                        nonfinite=nonfinite | bad | ~frame_ok, spread=candidate_spread(cands),
-                        nonfinite_frame=~frame_ok)
-        return safe, memory._replace(calls=memory.calls + 1), info
-
-    # --- persistent-distribution strategies: vanderer, vanderer_nomad, no_frm, no_dp, grad
-    state = memory.cem
-
-    if strategy == "grad":
-        def objective(mean, k):
-            cands = propose(mean[None])
-            finals = imagine_final_latents(params, cfg, latents, cands, k)
-            return soft_novelty(cfg, finals, memory)[0]
-
-        def ascend(carry, k):
-            mean, _ = carry
-            val, grad = jax.value_and_grad(objective)(mean, k)
-            ok = jnp.isfinite(val) & jnp.all(jnp.isfinite(grad))
-            mean = jnp.where(ok, mean + g.grad_lr * grad, mean)
-            return (mean, ok), val
-
-        (mean, ok), vals = jax.lax.scan(ascend, (state.mean, jnp.array(True)),
-                                        jax.random.split(k_iter, g.grad_steps))
-        guided = ok & jnp.any(memory.valid)
-        new_state = state._replace(mean=jnp.where(guided, mean, state.mean))
-        cands = propose(cem.sample(new_state, k_wm, n))
-        scores = jnp.full((n,), -jnp.inf)
-        nonfinite = ~ok
-        iter_info = (scores, cands, guided, nonfinite)
-        state = new_state
-    else:
-        def cem_iter(st, k):
-            k_s, k_e = jax.random.split(k)
-            flat = cem.sample(st, k_s, n)
-            cands = propose(flat)
-            # The variance gate (the paper: guidance only when the candidates differ enough) is a
-            # real branch: a run that is not vmapped skips the world model and the matching when
-            # the gate is shut (under vmap lax.cond runs both branches and selects).
-            spread_ok = candidate_spread(cands) >= g.variance_threshold
-            scores = jax.lax.cond(spread_ok, lambda: evaluate(cands, k_e),
-                                  lambda: jnp.full((n,), -jnp.inf, jnp.float32))
-            nonfinite = jnp.any(jnp.isnan(scores))
-            known = jnp.any(jnp.isfinite(scores))  # +inf everywhere = empty database
-            guided = known & ~nonfinite & spread_ok
-            upd = cem.update(st, flat, scores, g.top_r, g.min_std)
-            st = jax.tree.map(lambda a, b: jnp.where(guided, a, b), upd, st)
-            return st, (scores, cands, guided, nonfinite)
-
-        state, hist = jax.lax.scan(cem_iter, state, jax.random.split(k_iter, g.cem_iters))
-        scores, cands = hist[0][-1], hist[1][-1]
-        guided, nonfinite = jnp.any(hist[2]), jnp.any(hist[3])
-        iter_info = (scores, cands, guided, nonfinite)
-
-    scores, cands, guided, nonfinite = iter_info
-    final_flat = cem.sample(state, k_final, 1)
-    # The executed noise goes through the candidates' map: under DDIM that is x_T -> plan, so the
-    # refitted distribution decides the plan. The literal DDPM sampler gives it a fresh chain.
-    final_chain = (jax.random.normal(k_final_chain, (dp.num_diffusion_steps, 1, h_steps, 2))
-                   if literal_ddpm else None)
-    wp = propose(final_flat, final_chain)
-    executed_novelty = jnp.array(jnp.nan)
-    if g.score_executed and strategy != "grad":
-        executed_novelty = evaluate(wp, jax.random.fold_in(k_wm, 1))[0]
-    calls = memory.calls + 1
-    reset = (calls % g.reset_period) == 0
-    state = jax.tree.map(lambda a, b: jnp.where(reset, a, b), cem.reset(state), state)
-    safe, bad = _safe_plan(wp[0])
-    info = StepInfo(novelty=scores, candidates=cands, chosen=jnp.array(-1, jnp.int32),
-                    executed_novelty=executed_novelty, guided=guided,
-                    nonfinite=nonfinite | bad | ~frame_ok, spread=candidate_spread(cands),
-                    nonfinite_frame=~frame_ok)
-    return safe, memory._replace(cem=state, calls=calls), info
+    return propose
 
 
-guided_step = jax.jit(_guided_step, static_argnames=("cfg", "env"))
-guided_step.__doc__ = """guided_step(params, cfg, frames, memory, key) -> (waypoints (H, 2), memory, info)
-
-frames: (T+1, S, S, 3) uint8, oldest first, the current frame last (all encoded), or (S, S, 3)
-uint8, the newest frame only (only it is encoded; the older context latents come from
-`memory.context`, which every call updates). Jitted; `cfg` is static. Batch environments with
-`make_guided_step(cfg, batched=True)` (a vmap over frames, memory and key).
-"""
-
-
-def make_guided_step(cfg: Preset, donate: bool = False, batched: bool = False, env=None,
-                     score_fn=None):
-    """A jitted step specialised to `cfg`: `step(params, frames, memory, key, env_state=None)`.
-
-    `frames` as for `guided_step`: (T+1, S, S, 3) context frames, or (S, S, 3) the newest frame
-    only (latent cache in `memory.context`; each form compiles once).
-
-    `donate=True` lets XLA reuse the memory's buffers in place (the caller must not reuse the
-    memory it passed in). `batched=True` vmaps over a leading environment axis of frames, memory,
-    key and env_state (params shared). `env` is needed by the oracle strategies only.
-
-    `score_fn(waypoints (N, H, 2)) -> (N,)`, if given, scores the candidate plans (higher =
-    better) in place of the world model and the VCM (a synthetic or external objective; it is
-    what tests use to check that a score moves the executed plan).
-    """
-
-    def guided_step(params, frames, memory, key, env_state=None):
-        return _guided_step(params, cfg, frames, memory, key, env=env, env_state=env_state,
-                            score_fn=score_fn)
-
-    fn = guided_step
-    if batched:
-        vfn = jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))
-
-        def batched_guided_step(params, frames, memory, key, env_state=None):
-            return vfn(params, frames, memory, key, env_state)
-
-        fn = batched_guided_step
-
-    return jax.jit(fn, donate_argnums=(2,) if donate else ())
-
-
-def needs_env(cfg: Preset) -> bool:
-    return strategies.REGISTRY[cfg.guidance.strategy].reads_env
+def executed_chain(cfg: Preset, key_final_chain):
+    """The executed noise's own DDPM chain (None under DDIM, where x_T alone decides the plan)."""
+    dp = _denoiser_config(cfg)
+    if dp.sampler != "ddpm":
+        return None
+    return jax.random.normal(key_final_chain, (dp.num_diffusion_steps, 1, dp.horizon, 2))
 
 
 def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_only: bool = False) -> None:
