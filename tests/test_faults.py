@@ -225,7 +225,8 @@ class Ctx:
 @pytest.fixture(scope="module")
 def ctx(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(guidance, "encode_frames", _nan_for_white(guidance.encode_frames))
+        # the blocks' own name: every strategy's step encodes through guidance.blocks
+        mp.setattr(guidance.blocks, "encode_frames", _nan_for_white(guidance.blocks.encode_frames))
         yield Ctx(tmp_path_factory.mktemp("faults"))
 
 
