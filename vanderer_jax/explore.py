@@ -265,8 +265,8 @@ class Explorer:
 
         def step(params, state, key):
             wp, memory, info = guidance.guided_step(params, cfg, state.env_state.obs["rgb"], state.memory, key,
-                                                     env=env if oracle else None,
-                                                     env_state=state.env_state if oracle else None)
+                                                    env=env if oracle else None,
+                                                    env_state=state.env_state if oracle else None)
             return ExplorerState(env.step(state.env_state, wp), memory), ExplorerInfo(wp, info)
 
         self._reset = jax.jit(reset)

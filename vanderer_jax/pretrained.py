@@ -19,9 +19,11 @@ from vanderer_jax.config import Preset
 from vanderer_jax.guidance import GuidanceParams
 from vanderer_jax.nets import rnd as rnd_net
 from vanderer_jax.nets import vae as vae_net
+
+
 def _needs(strategy: str | None) -> tuple[str, ...]:
     if strategy is None:
-        return ("policy", "world_model", "nomad", "rnd")
+        return strategies.NETS + ("rnd",)
     spec = strategies.REGISTRY[strategy]
     return spec.nets + spec.random_nets
 
