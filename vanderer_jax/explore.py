@@ -51,21 +51,6 @@ class EpisodeTrace(NamedTuple):
     start_pose: jax.Array  # (3,) pose at reset
 
 
-def _push_frame(frames, rgb):
-    """Slide a raw-frame context window: drop the oldest frame, append the newest.
-
-    The drivers no longer carry frames (the latent cache in `guidance.Memory` does); kept for
-    callers that build (T+1, S, S, 3) windows themselves.
-    """
-    return jnp.concatenate([frames[1:], rgb[None]], axis=0)
-
-
-def _initial_frames(cfg: Preset, rgb):
-    # Before the robot has a history, the first frame stands in for the missing ones (the
-    # latent cache does the same on its first call).
-    return jnp.repeat(rgb[None], cfg.policy.context_frames, axis=0)
-
-
 def _pose(state):
     return state.info["pose"]
 
