@@ -115,24 +115,16 @@ def main(argv=None) -> int:
     return 0
 
 
-def _cpu_name() -> str:
-    import platform
-
-    try:
-        return next(l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name"))
-    except Exception:
-        return platform.processor() or "cpu"
-
-
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
     """`<weights>/<name>.msgpack` (float16) + its manifest (config, data and town hashes, device)."""
     from vanderer_jax.data import collect as C
+    from vanderer_jax.machine import cpu_name
     from vanderer_jax.train import checkpoint as ckpt
     from vanderer_jax.train import trainers as tr
 
     meta = {"net": args.net, "config": ckpt.config_dict(net_cfg), "preset": preset.name,
             "data_hash": m.get("content_hash"), "town_hash": C.town_hash(towns),
-            "device": f"cpu: {_cpu_name()} x{os.cpu_count()}", "store_dtype": "float16",
+            "device": f"cpu: {cpu_name()} x{os.cpu_count()}", "store_dtype": "float16",
             "vae_sha256": vae_manifest.get("sha256"), **res.info, **(extra or {})}
     return ckpt.save_params(os.path.join(args.weights, f"{name}.msgpack"), tr.params_as_stored(res.params, "float16"), meta)
 

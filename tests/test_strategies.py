@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from vanderer_jax import pretrained, strategies, sweep
+from vanderer_jax import guidance, pretrained, strategies, sweep
+from vanderer_jax.guidance import baselines
 from vanderer_jax.config import GuidanceConfig, get_preset
 
 
@@ -58,14 +62,6 @@ def test_runs_go_stale_only_on_fields_their_strategy_reads():
 def test_a_step_composed_from_the_blocks_runs_and_chooses_by_its_score():
     """The README's "Adding a strategy" example: best-of-N with a scorer of one line executes the
     candidate with the farthest end point, and every registered step resolves."""
-    import functools
-
-    import jax.numpy as jnp
-    import numpy as np
-
-    from vanderer_jax import guidance
-    from vanderer_jax.guidance import baselines
-
     def end_distance(params, cfg, prep, memory, env=None, env_state=None, cost=None):
         return (lambda waypoints, key: jnp.linalg.norm(waypoints[:, -1], axis=-1)), memory
 
