@@ -29,6 +29,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
+# a warm start continues a converged net on new data: half the peak rate, a fresh warm-up
+WARM_START_LR_FRAC = 0.5
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--net", default="world_model", choices=("world_model", "nomad", "policy"))
@@ -43,6 +47,11 @@ def main(argv=None) -> int:
                    help="noise injection while collecting: std (m) of the expert's sideways route shift")
     p.add_argument("--batch-size", type=int, default=None,
                    help="training batch size (default: the net's, trainers.DEFAULTS: 256 for the policy)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="policy: start the base model from DIR/policy.msgpack (a warm start on new data) "
+                        "instead of a fresh init; its checkpoints and log get the suffix _warm")
+    p.add_argument("--lr", type=float, default=None,
+                   help="peak learning rate (default: the net's; with --init-from, half of it)")
     p.add_argument("--budget-s", type=float, default=1500.0, help="training wall-clock budget")
     p.add_argument("--weights", default=os.path.join(ROOT, "vanderer_jax", "weights"))
     p.add_argument("--seed", type=int, default=1)
@@ -77,9 +86,13 @@ def main(argv=None) -> int:
     vae_params, vae_manifest = W.load_weights("vae", tmpl.vae, weights_dir=args.weights)
     vcfg = dataclasses.replace(preset.vae, scale_factor=float(vae_manifest["scale_factor"]))
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)
-    tc = dataclasses.replace(tr.DEFAULTS[args.net], batch_size=args.batch_size or tr.DEFAULTS[args.net].batch_size,
-                             seed=args.seed)
-    log_path = os.path.join(args.data, f"train_{args.net}.jsonl")
+    if args.init_from and args.net != "policy":
+        p.error("--init-from is for --net policy")
+    base_tc = tr.DEFAULTS[args.net]
+    lr = args.lr or (base_tc.lr * WARM_START_LR_FRAC if args.init_from else base_tc.lr)
+    tc = dataclasses.replace(base_tc, batch_size=args.batch_size or base_tc.batch_size, seed=args.seed, lr=lr)
+    run_tag = "_warm" if args.init_from else ""
+    log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
     if args.net in ("world_model", "policy"):
         # the latents are kept beside the data (per VAE and data hash): a resumed run skips encoding
         cache = os.path.join(args.data, f"latents_{vae_manifest.get('sha256', 'vae')[:12]}_"
@@ -97,7 +110,7 @@ def main(argv=None) -> int:
             log(f"encode: {len(train) + len(val)} frames in {time.time() - t:.1f}s (std {np.std(lat_train):.3f})")
     if args.net == "policy":
         return train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, tc, log_path, log,
-                                      m, towns, vae_manifest)
+                                      m, towns, vae_manifest, run_tag)
     if args.net == "world_model":
         res = tr.train_world_model(train, val, lat_train, lat_val, preset.world_model, vcfg.latent_shape, tc=tc,
                                    budget_s=args.budget_s, log_path=log_path, progress=args.progress, log=log,
@@ -130,13 +143,17 @@ def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) 
 
 
 def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, tc, log_path, log, m, towns,
-                           vae_manifest) -> int:
-    """The base policy to `--steps`, then one fine-tune per town; every stage checkpointed and
-    resumed, its weights written once it is complete."""
+                           vae_manifest, run_tag="") -> int:
+    """The base policy to `--steps` (from `--init-from`'s policy if given), then one fine-tune per
+    town; every stage checkpointed and resumed, its weights written once it is complete."""
+    import jax
+
+    from vanderer_jax import pretrained
+    from vanderer_jax import weights as W
     from vanderer_jax.train import trainers as tr
 
     def stage(name, steps, **kw):
-        ckpt_path = os.path.join(args.data, f"ckpt_{name}")
+        ckpt_path = os.path.join(args.data, f"ckpt_{name}{run_tag}")
         res = tr.train_policy_net("policy", train, val, lat_train, lat_val, preset.policy, vcfg.latent_shape,
                                   steps=steps, deadline=deadline, ckpt_path=ckpt_path, log_path=log_path,
                                   progress=args.progress, log=log, seed=args.seed, **kw)
@@ -146,10 +163,26 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         return res, done
 
     deadline = time.time() + args.budget_s
-    base, done = stage("policy", args.steps, tc=tc)
+    init, warm = None, {}
+    if args.init_from:
+        # a copy beside the data: the finished base overwrites policy.msgpack in --weights, which
+        # may be --init-from, and a resumed run must still name (and start from) the same init
+        import shutil
+        snap = os.path.join(args.data, "init_policy")
+        if not os.path.exists(os.path.join(snap, "policy.json")):
+            os.makedirs(snap + ".tmp", exist_ok=True)
+            for f in ("policy.msgpack", "policy.json"):
+                shutil.copyfile(os.path.join(args.init_from, f), os.path.join(snap + ".tmp", f))
+            os.replace(snap + ".tmp", snap)
+        tmpl = pretrained.param_templates(preset, "random").policy
+        init, man = W.load_weights("policy", tmpl, weights_dir=snap)
+        init = jax.tree.map(lambda x: x.astype("float32") if x.dtype == "float16" else x, init)
+        warm = {"init_from": {"sha256": man.get("sha256"), "steps": man.get("steps"), "epochs": man.get("epochs"),
+                              "data_hash": man.get("data_hash"), "town_hash": man.get("town_hash")}}
+    base, done = stage("policy", args.steps, tc=tc, init=init)
     if not done:
         return 3
-    _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest)
+    _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest, warm)
     ft_steps = args.finetune_steps or max(1, args.steps // 25)
     ft_tc = dataclasses.replace(tc, lr=tc.lr * tr.FINETUNE_LR_FRAC, warmup_frac=0.0)
     for town in towns:
@@ -160,7 +193,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         if not done:
             return 3
         _save(args, f"policy_{town}", res, preset.policy, preset, m, towns, vae_manifest,
-              {"town": town, "finetune": True, "base": "policy.msgpack"})
+              {"town": town, "finetune": True, "base": "policy.msgpack", **warm})
     tr.plot_curves(log_path, os.path.join(args.weights, "train_curves_policy_cpu.png"))
     return 0
 

@@ -147,13 +147,20 @@ def test_vmap_over_stacked_worlds(world):
     assert h(cams[None], yaws[None]).shape == (1, 2, 32, 32, 3)
 
 
-def test_vmap_rule_plain_branch(world, town, monkeypatch):
-    """The accelerator branch of the vmap rule (a plain vmap) gives the same frames."""
+def test_vmap_rule_both_branches(world, town):
+    """Both branches of the vmap rule (frame by frame, and the accelerators' plain vmap) give the
+    same frames, and "auto" takes the sequential one on the CPU."""
     poses = jnp.asarray(town.start_poses(6, 2))
-    f = lambda: np.asarray(jax.jit(jax.vmap(lambda q: render.render_pose(world, q, CFG)))(poses))
-    seq = f()
-    monkeypatch.setattr(render, "_sequential_batches", lambda: False)
-    np.testing.assert_array_equal(f(), seq)
+
+    def f(mode):
+        cfg = dataclasses.replace(CFG, batch_render=mode)
+        return np.asarray(jax.jit(jax.vmap(lambda q: render.render_pose(world, q, cfg)))(poses))
+
+    seq = f("sequential")
+    np.testing.assert_array_equal(f("vmap"), seq)
+    np.testing.assert_array_equal(f("auto"), seq)
+    assert render.sequential_batches(dataclasses.replace(CFG, batch_render="auto")) == (jax.default_backend() == "cpu")
+    assert not render.sequential_batches(dataclasses.replace(CFG, batch_render="vmap"))
 
 
 def test_image_content(world, town):

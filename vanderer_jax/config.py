@@ -32,6 +32,14 @@ COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
 # (row, col) position scaled to [0, POSITION_WEIGHT] (c + 2). MASt3R's descriptors come from a
 # ViT and carry context and position; our VAE latents carry neither.
 DESCRIPTORS = ("patch", "neighbourhood", "position")
+# how the VCM's matching runs (same values): "gemm" the nearest-neighbour searches as GEMMs over
+# tiles of entries, "direct" the per-pair difference kernel, "auto" GEMM for "unmatched_far" and
+# "aligned_l2" and direct for the others (matching.novelty; docs/performance.md has the timings)
+MATCHING_KERNELS = ("auto", "gemm", "direct")
+# how a vmapped batch of frames is rendered (same pixels): "sequential" one frame after another
+# (its working set stays in cache: the fast way on CPU), "vmap" as one wide array (GPU/TPU),
+# "auto" sequential on the CPU backend and vmap elsewhere
+BATCH_RENDERS = ("auto", "sequential", "vmap")
 
 
 def parse_cost_spec(spec: str) -> dict:
@@ -305,6 +313,10 @@ class GuidanceConfig:
     top_k_fraction: float = 0.32  # paper: 250 of 784 patches; default round(0.32 * patches)
     descriptor: str = "neighbourhood"  # what a patch is matched by (DESCRIPTORS); "aligned_l2" ignores it
     match_stride: int = 1  # seed grid stride of the reciprocal matching
+    # the matching's execution (same values): its kernel (MATCHING_KERNELS) and how many
+    # (query, entry) pairs it takes at once (None: matching.default_pair_batch for the backend)
+    matching_kernel: str = "auto"
+    pair_batch: int | None = None
     rollout_stride: int = 1  # waypoints per world-model step (1 = per-waypoint, H = one jump)
     # which imagined views a candidate is scored by: "final" the last predicted latent (the
     # paper's), "all" the mean novelty of every latent of the rollout (H / rollout_stride views)
@@ -327,6 +339,10 @@ class GuidanceConfig:
         _check(self.cost in COSTS, f"GuidanceConfig.cost must be one of {COSTS}, got {self.cost!r}")
         _check(self.descriptor in DESCRIPTORS,
                f"GuidanceConfig.descriptor must be one of {DESCRIPTORS}, got {self.descriptor!r}")
+        _check(self.matching_kernel in MATCHING_KERNELS,
+               f"GuidanceConfig.matching_kernel must be one of {MATCHING_KERNELS}, got {self.matching_kernel!r}")
+        _check(self.pair_batch is None or self.pair_batch >= 1,
+               f"GuidanceConfig.pair_batch must be None or >= 1, got {self.pair_batch!r}")
         _positive(self, "num_candidates", "top_r", "cem_iters", "reset_period", "min_std",
                   "db_capacity", "db_stride", "top_k_fraction", "match_stride", "rollout_stride",
                   "rnd_steps", "rnd_lr", "grad_steps", "grad_lr", "soft_temperature", "nomad_samples",
@@ -368,6 +384,7 @@ class EnvConfig:
     max_decel: float = 6.0  # m/s^2, PID brake limit
     contact_boxes: int = 4  # nearest collision proxies given to MJX's narrow phase per step
     num_start_poses: int = 128  # lane start poses per town that reset() draws from
+    batch_render: str = "auto"  # how a vmapped batch of frames is rendered (BATCH_RENDERS)
 
     def __post_init__(self):
         _check_types(self)
@@ -375,6 +392,8 @@ class EnvConfig:
                   "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k",
                   "max_accel", "max_decel", "contact_boxes", "num_start_poses")
         _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")
+        _check(self.batch_render in BATCH_RENDERS,
+               f"EnvConfig.batch_render must be one of {BATCH_RENDERS}, got {self.batch_render!r}")
         # one simulation step of more than a second is not a simulation (the PID and the contacts
         # assume small steps); the shipped runs use 0.05 s
         _check(self.sim_dt <= 1.0, f"EnvConfig.sim_dt must be in (0, 1] seconds, got {self.sim_dt!r}")

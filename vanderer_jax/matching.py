@@ -581,18 +581,24 @@ def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
     return max(1, min(N, pair_batch // E)), E
 
 
-# Backends on which "paper" and "match_fraction" take the GEMM path of `novelty` (`_tile`);
-# elsewhere they keep the per-pair direct-difference kernel (`_novelty_reference`), which measured
-# faster for them on the idle 2-core Intel Xeon VM (match_fraction 88.0 vs 100.1 ms, paper 106.3
-# vs 117.1 ms at the cpu preset's shape; docs/performance.md). On the H100
-# the GEMM path is faster only for match_fraction (5.9 vs 7.5 ms), which the default cost is not.
-GEMM_MATCHING_BACKENDS: tuple[str, ...] = ()
+# The kernel `novelty` takes for each cost under kernel="auto": the GEMM path (`_tile`) for
+# "unmatched_far" and "aligned_l2"; "paper" and "match_fraction" keep the per-pair
+# direct-difference kernel (`_novelty_reference`), which measured faster for them on the idle
+# 2-core Intel Xeon VM (match_fraction 88.0 vs 100.1 ms, paper 106.3 vs 117.1 ms at the cpu
+# preset's shape; docs/performance.md). On the H100 the GEMM path is faster only for
+# match_fraction (5.9 vs 7.5 ms): pass kernel="gemm" there.
+GEMM_BY_DEFAULT = ("unmatched_far", "aligned_l2")
+_KERNEL_GEMM = {"auto": None, "gemm": True, "direct": False}
 
 
 def _use_gemm(cost: str, gemm: bool | None) -> bool:
-    if gemm is not None:
-        return gemm
-    return cost in ("unmatched_far", "aligned_l2") or jax.default_backend() in GEMM_MATCHING_BACKENDS
+    return cost in GEMM_BY_DEFAULT if gemm is None else gemm
+
+
+def _check_kernel(kernel: str) -> bool | None:
+    if kernel not in _KERNEL_GEMM:
+        raise ValueError(f"kernel must be one of {tuple(_KERNEL_GEMM)}, got {kernel!r}")
+    return _KERNEL_GEMM[kernel]
 
 
 def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride: int, pair_batch: int,
@@ -648,7 +654,7 @@ def _novelty_prepared(pred, pdb: PreparedDatabase, top_k: int, cost: str, stride
 @partial(jax.jit, static_argnames=("top_k", "cost", "stride", "pair_batch", "gemm"))
 def _novelty(pred, database, valid, top_k: int, cost: str, stride: int, pair_batch: int,
              gemm: bool | None = None):
-    """`novelty` after its checks; gemm=None: the faster path for this cost and backend,
+    """`novelty` after its checks; gemm=None: the faster path for this cost (GEMM_BY_DEFAULT),
     True / False forces the GEMM path (`_tile`) / the per-pair kernel (`_novelty_reference`)."""
     if not _use_gemm(cost, gemm):
         return _novelty_reference(pred, database, valid, top_k, cost, stride, pair_batch)
@@ -659,7 +665,8 @@ _novelty_prepared_jit = jax.jit(_novelty_prepared, static_argnames=("top_k", "co
 
 
 def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
-            cost: str = "paper", stride: int = 1, pair_batch: int | None = None) -> jax.Array:
+            cost: str = "paper", stride: int = 1, pair_batch: int | None = None,
+            kernel: str = "auto") -> jax.Array:
     """Novelty n(pred) = min over valid database entries of the pair cost D(pred, entry).
 
     pred (..., h, w, c) with any leading candidate axes; database (M, h, w, c); valid (M,) bool.
@@ -668,15 +675,17 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
     pairs at a time (`lax.map`; default `default_pair_batch`) to bound memory.
     Jitted (top_k, cost, stride, pair_batch static); callable inside an outer jit.
 
-    Two kernels, same values (tests/test_matching.py checks them against each other and numpy):
-    "unmatched_far" and "aligned_l2" (and, on backends in GEMM_MATCHING_BACKENDS, all costs)
-    take the GEMM path: both nearest-neighbour searches of a candidate against a tile of entries
-    as GEMMs over [|b|^2, b] / [|a|^2, a] (database side precomputed once, `prepare_database`),
-    lowest-index argmins from two vertical block-min reductions ("unmatched_far": NN distances
-    from the GEMM's minima, no argmin, each candidate's best entry re-scored exactly); the
-    others keep the per-pair direct-difference kernel (`_novelty_reference`), measured as fast on the 2-core CPU.
+    Two kernels, same values (tests/test_matching.py checks them against each other and numpy),
+    chosen by `kernel` ("gemm", "direct", or "auto": GEMM for the costs in GEMM_BY_DEFAULT,
+    "unmatched_far" and "aligned_l2"). The GEMM path: both nearest-neighbour searches of a
+    candidate against a tile of entries as GEMMs over [|b|^2, b] / [|a|^2, a] (database side
+    precomputed once, `prepare_database`), lowest-index argmins from two vertical block-min
+    reductions ("unmatched_far": NN distances from the GEMM's minima, no argmin, each
+    candidate's best entry re-scored exactly). "direct" is the per-pair direct-difference kernel
+    (`_novelty_reference`), measured faster for "paper" and "match_fraction" on the 2-core CPU.
     """
     _check_cost(cost)
+    gemm = _check_kernel(kernel)
     if jnp.ndim(pred) < 3:
         raise ValueError(f"pred must be (..., h, w, c), got shape {jnp.shape(pred)}")
     if jnp.ndim(database) != 4 or database.shape[1:] != pred.shape[-3:]:
@@ -694,15 +703,16 @@ def novelty(pred: jax.Array, database: jax.Array, valid: jax.Array, top_k: int,
         pair_batch = default_pair_batch(cost, h, w, c)
     elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
         raise ValueError(f"pair_batch must be an int >= 1 or None, got {pair_batch!r}")
-    return _novelty(pred, database, valid, int(top_k), cost, int(stride), int(min(pair_batch, n_pairs)))
+    return _novelty(pred, database, valid, int(top_k), cost, int(stride), int(min(pair_batch, n_pairs)), gemm)
 
 
 def novelty_prepared(pred: jax.Array, prepared: PreparedDatabase, top_k: int, cost: str = "paper",
-                     stride: int = 1, pair_batch: int | None = None) -> jax.Array:
+                     stride: int = 1, pair_batch: int | None = None, kernel: str = "auto") -> jax.Array:
     """`novelty` against a `prepare_database` result: the same values, with the database-side
     work (centring, norms, the GEMM operands, finiteness) done once for all calls that share
     the database state (e.g. every CEM iteration of one guided step). Callable inside a jit."""
     _check_cost(cost)
+    gemm = _check_kernel(kernel)
     M, h, w, c = prepared.entries.shape
     if jnp.ndim(pred) < 3 or pred.shape[-3:] != (h, w, c):
         raise ValueError(f"pred must be (..., {h}, {w}, {c}) to match the database, got shape {jnp.shape(pred)}")
@@ -715,4 +725,4 @@ def novelty_prepared(pred: jax.Array, prepared: PreparedDatabase, top_k: int, co
         pair_batch = default_pair_batch(cost, h, w, c)
     elif not (isinstance(pair_batch, (int, np.integer)) and pair_batch >= 1):
         raise ValueError(f"pair_batch must be an int >= 1 or None, got {pair_batch!r}")
-    return _novelty_prepared_jit(pred, prepared, int(top_k), cost, int(stride), int(min(pair_batch, n * M)))
+    return _novelty_prepared_jit(pred, prepared, int(top_k), cost, int(stride), int(min(pair_batch, n * M)), gemm)

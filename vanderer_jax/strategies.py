@@ -39,6 +39,9 @@ class Strategy:
     proposal: str = "policy"
     # the step function, "module:function" (guidance.guided_step imports it when first used)
     step: str = ""
+    # `init_memory(params, cfg) -> Memory`, "module:function": the memory of its first call with
+    # the strategy's own fields (default: the shared memory with the latent cache)
+    init_memory: str = _G + "blocks:init_memory"
 
     def __post_init__(self):
         bad = [n for n in self.nets if n not in NETS]
@@ -46,8 +49,9 @@ class Strategy:
             raise ValueError(f"Strategy {self.name!r}: unknown nets {bad}; shipped nets are {NETS}")
         if self.proposal not in PROPOSALS:
             raise ValueError(f"Strategy {self.name!r}: proposal must be one of {PROPOSALS}, got {self.proposal!r}")
-        if self.step.count(":") != 1:
-            raise ValueError(f"Strategy {self.name!r}: step must be 'module:function', got {self.step!r}")
+        for f in ("step", "init_memory"):
+            if getattr(self, f).count(":") != 1:
+                raise ValueError(f"Strategy {self.name!r}: {f} must be 'module:function', got {getattr(self, f)!r}")
 
 
 _DECLARED = (
@@ -61,28 +65,29 @@ _DECLARED = (
              ("policy",), vcm=False, aliases=("nomad_star",), step=_G + "baselines:random"),
     Strategy("rnd", "DP-RND", "DP-RND: N policy samples scored by online Random Network Distillation error",
              ("policy", "world_model"), vcm=False, own_fields=("rnd_steps", "rnd_lr"), aliases=("dp_rnd",),
-             random_nets=("rnd",), step=_G + "baselines:rnd"),
+             random_nets=("rnd",), step=_G + "baselines:rnd", init_memory=_G + "baselines:init_rnd_memory"),
     Strategy("no_frm", "w/o FRM",
              "ablation: VANDERER with index-aligned per-patch L2 instead of reciprocal matching",
              ("policy", "world_model"), vcm=True, step=_G + "vanderer:no_frm"),
     Strategy("no_dp", "w/o DP", "ablation: Gaussian action candidates and CEM over actions (no diffusion policy)",
              ("world_model",), vcm=True, proposal="actions", step=_G + "vanderer:no_dp"),
     Strategy("nomad", "NoMaD", "NoMaD baseline: EfficientNet policy, the first of its samples",
-             ("nomad",), vcm=False, own_fields=("nomad_samples",), proposal="nomad", step=_G + "baselines:nomad"),
+             ("nomad",), vcm=False, own_fields=("nomad_samples",), proposal="nomad", step=_G + "baselines:nomad",
+             init_memory=_G + "baselines:init_nomad_memory"),
     Strategy("grad", "gradient guidance",
              "gradient ascent on visual novelty w.r.t. the noise mean (differentiable variant)",
              ("policy", "world_model"), vcm=True, own_fields=("grad_steps", "grad_lr", "soft_temperature"),
              step=_G + "gradient:grad"),
     Strategy("vanderer_nomad", "VANDERER on NoMaD's policy (extra)",
              "VANDERER's CEM + VCM over the NoMaD policy's initial noise", ("nomad", "world_model"), vcm=True,
-             proposal="nomad", step=_G + "vanderer:vanderer_nomad"),
+             proposal="nomad", step=_G + "vanderer:vanderer_nomad", init_memory=_G + "vanderer:init_nomad_pair_memory"),
     Strategy("oracle_wm", "oracle world model (diagnostic)",
              "diagnostic: candidates' futures rendered by the simulator instead of predicted",
              ("policy",), vcm=True, reads_env=True, step=_G + "vanderer:oracle_wm"),
     Strategy("oracle_novelty", "oracle novelty (diagnostic)",
              "diagnostic: candidates scored by true geometric novelty",
              ("policy",), vcm=False, own_fields=("visited_capacity",), reads_env=True,
-             step=_G + "vanderer:oracle_novelty"),
+             step=_G + "vanderer:oracle_novelty", init_memory=_G + "vanderer:init_visited_memory"),
     Strategy("oracle_path", "oracle unvisited path cells (diagnostic)",
              "diagnostic upper bound: greedy on the not-yet-visited 4 m cells each path crosses",
              ("policy",), vcm=False, reads_env=True, step=_G + "baselines:oracle_path"),

@@ -291,7 +291,7 @@ STRATEGY_ONLY_FIELDS = {f: tuple(s.name for s in strategies.REGISTRY.values() if
 
 # fields that change how a run is computed, not what: equal results up to float re-association
 # (tests/test_world_model.py), so a change in them leaves finished runs as they were
-EXECUTION_ONLY_FIELDS = ("world_model.unroll",)
+EXECUTION_ONLY_FIELDS = ("world_model.unroll", "guidance.matching_kernel", "guidance.pair_batch", "env.batch_render")
 
 
 def _config_diff(old, new, prefix="") -> list[str]:

@@ -241,9 +241,12 @@ def _depth_ids_impl(world, cam_pos, cam_yaw, cfg, cull):
     return t.reshape(S, S), gid.reshape(S, S)
 
 
-def _sequential_batches() -> bool:
-    """Render a vmapped batch frame by frame (CPU) rather than as one wide array (GPU/TPU)."""
-    return jax.default_backend() == "cpu"
+def sequential_batches(cfg: EnvConfig) -> bool:
+    """Whether a vmapped batch is rendered frame by frame rather than as one wide array
+    (`EnvConfig.batch_render`; "auto": frame by frame on the CPU backend, where it is faster)."""
+    if cfg.batch_render == "auto":
+        return jax.default_backend() == "cpu"
+    return cfg.batch_render == "sequential"
 
 
 @functools.lru_cache(maxsize=None)
@@ -263,7 +266,7 @@ def _batched(impl, cfg: EnvConfig, cull: bool):
         args = (world, cam_pos, cam_yaw)
         leaves, tree = jax.tree.flatten(args)
         flags = jax.tree.leaves(in_batched)
-        if not _sequential_batches():
+        if not sequential_batches(cfg):
             axes = jax.tree.unflatten(tree, [0 if b else None for b in flags])
             out = jax.vmap(one, in_axes=tuple(axes))(*args)
         else:

@@ -22,14 +22,16 @@ through the same map as the candidates did and CEM moves the executed plan. With
 The oracles need the environment (static) and its state: `guided_step(..., env=env,
 env_state=state)`. They read the evaluation-only pose, so they are upper bounds, never methods.
 
-Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments.
+Memory is a fixed-shape pytree, so one compile serves every call and `vmap` batches environments;
+`init_memory(params, cfg)` builds it with the strategy's own fields (`Memory.own`).
 A new strategy is a step function in one file and one line in `strategies.py` (README: "Adding a
 strategy").
 """
 
 from vanderer_jax.guidance.blocks import (  # noqa: F401
     GuidanceParams, Memory, StepInfo, actions_to_waypoints, candidate_spread, context_frames_raw, context_latents,
-    encode_frames, end_poses, geometric_novelty, imagine_final_latents, imagine_latents, init_memory,
+    encode_frames, end_poses, geometric_novelty, imagine_final_latents, imagine_latents,
     noise_to_waypoints, nomad_noise_to_waypoints, path_points, push_context, score_novelty, soft_novelty,
     unvisited_cells_crossed, validate_inputs)
-from vanderer_jax.guidance.step import guided_step, make_guided_step, needs_env, step_function  # noqa: F401
+from vanderer_jax.guidance.step import (  # noqa: F401
+    guided_step, init_memory, make_guided_step, needs_env, step_function)

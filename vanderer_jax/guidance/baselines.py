@@ -11,8 +11,10 @@ import optax
 
 from vanderer_jax import cem, policy
 from vanderer_jax.guidance import scores
-from vanderer_jax.guidance.blocks import (StepInfo, _num_candidates, _rnd_optimizer, _safe_plan, candidate_spread,
-                                          context_frames_raw, make_proposer, nomad_noise_to_waypoints, prepare,
+from typing import Any, NamedTuple
+
+from vanderer_jax.guidance.blocks import (StepInfo, _safe_plan, base_memory, candidate_spread, context_frames_raw,
+                                          frame_context, make_proposer, nomad_noise_to_waypoints, prepare,
                                           step_keys)
 from vanderer_jax.nets import rnd as rnd_net
 
@@ -20,7 +22,7 @@ from vanderer_jax.nets import rnd as rnd_net
 def random(params, cfg, frames, memory, key, **_):
     """NoMaD*: one sample of our diffusion policy from N(0, I), no guidance."""
     keys = step_keys(key)
-    n = _num_candidates(cfg)
+    n = cfg.guidance.num_candidates
     prep = prepare(params, cfg, frames, memory)
     propose = make_proposer(params, cfg, prep.c_t, keys.chain, n)
     wp = propose(cem.sample(cem.init(2 * cfg.policy.horizon), keys.final, 1))
@@ -38,7 +40,7 @@ def best_of_n(params, cfg, frames, memory, key, env=None, env_state=None, score_
     has a finite score). No persistent distribution. `learn(params, cfg, memory) -> memory` runs
     after scoring (DP-RND trains its predictor)."""
     keys = step_keys(key)
-    n = _num_candidates(cfg)
+    n = cfg.guidance.num_candidates
     prep = prepare(params, cfg, frames, memory)
     propose = make_proposer(params, cfg, prep.c_t, keys.chain, n)
     evaluate, memory = scorer(params, cfg, prep, prep.memory, env, env_state, None)
@@ -58,6 +60,25 @@ def best_of_n(params, cfg, frames, memory, key, env=None, env_state=None, score_
     return safe, memory._replace(calls=memory.calls + 1), info
 
 
+class RNDState(NamedTuple):
+    """DP-RND's own memory: the online-trained predictor and its optimiser state."""
+
+    predictor: Any
+    opt: Any
+
+
+def _rnd_optimizer(cfg):
+    return optax.adam(cfg.guidance.rnd_lr)
+
+
+def init_rnd_memory(params, cfg):
+    """DP-RND starts from the shipped (random) predictor, which it then trains online."""
+    if params.rnd_predictor_init is None or params.rnd_target is None:
+        raise ValueError("strategy 'rnd' needs GuidanceParams.rnd_predictor_init and rnd_target")
+    pred = params.rnd_predictor_init
+    return base_memory(cfg, own=RNDState(pred, _rnd_optimizer(cfg).init(pred)))
+
+
 def train_rnd(params, cfg, memory):
     """A few optax steps of the RND predictor on the valid database entries."""
     opt = _rnd_optimizer(cfg)
@@ -73,8 +94,8 @@ def train_rnd(params, cfg, memory):
         upd, st = opt.update(grads, st, pred)
         return (optax.apply_updates(pred, upd), st), None
 
-    (pred, st), _ = jax.lax.scan(one, (memory.rnd_predictor, memory.rnd_opt), None, length=cfg.guidance.rnd_steps)
-    return memory._replace(rnd_predictor=pred, rnd_opt=st)
+    (pred, st), _ = jax.lax.scan(one, tuple(memory.own), None, length=cfg.guidance.rnd_steps)
+    return memory._replace(own=RNDState(pred, st))
 
 
 greedy = best_of_n
@@ -82,11 +103,16 @@ rnd = functools.partial(best_of_n, scorer=scores.imagined_rnd, learn=train_rnd)
 oracle_path = functools.partial(best_of_n, scorer=scores.path_cells)
 
 
+def init_nomad_memory(params, cfg):
+    """NoMaD's policy reads raw frames: its cache holds the (T+1, S, S, 3) uint8 context."""
+    return base_memory(cfg, context=frame_context(cfg))
+
+
 def nomad(params, cfg, frames, memory, key, **_):
     """NoMaD: the EfficientNet policy on raw frames; the first of `nomad_samples` samples is
     executed (if it is not finite, the first finite one, else a stop)."""
     keys = step_keys(key)
-    n = _num_candidates(cfg)
+    n = cfg.guidance.nomad_samples
     frames, memory = context_frames_raw(frames, memory)
     c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, frames)
     x_T = jax.random.normal(keys.final, (n, cfg.nomad.horizon, 2))

@@ -32,7 +32,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from vanderer_jax import cem, matching, policy, strategies, world_model
 from vanderer_jax.config import Preset
@@ -51,17 +50,16 @@ class GuidanceParams(NamedTuple):
 
 
 class Memory(NamedTuple):
-    """Everything a guided step carries to the next one. Fixed shapes."""
+    """Everything a guided step carries to the next one. Fixed shapes.
+
+    The fields every strategy shares come first; `own` is the strategy's own state, set by its
+    `init_memory` (DP-RND: `baselines.RNDState`; oracle_novelty: `scores.Visited`; None for the rest)."""
 
     database: jax.Array  # (M, h, w, c) past latents (db_policy "thin": oldest first; "ring": ring buffer)
     valid: jax.Array  # (M,) bool
     insert_at: jax.Array  # () int32, next slot
     cem: cem.CEMState  # noise (or action) distribution, (2H,)
     calls: jax.Array  # () int32, policy calls so far
-    rnd_predictor: Any  # DP-RND predictor params (None otherwise)
-    rnd_opt: Any  # its optax state
-    visited: Any = None  # oracle_novelty: (V, 2) visited positions ring buffer (None otherwise)
-    visited_valid: Any = None  # (V,) bool
     # Latent cache: the context window of the last call, oldest first, the current view last.
     # (T+1, h, w, c) float32 VAE latents; nomad: (T+1, S, S, 3) uint8 raw frames;
     # vanderer_nomad: the pair (raw frames, latents).
@@ -70,6 +68,7 @@ class Memory(NamedTuple):
     db_stride: Any = None  # set by init_memory; () int32: calls between database inserts now (doubles at each thinning)
     # () int32: calls whose frame latents were not finite (kept out of the context and database)
     nonfinite_frames: Any = None
+    own: Any = None  # the strategy's own state (see above)
 
 
 class StepInfo(NamedTuple):
@@ -85,63 +84,56 @@ class StepInfo(NamedTuple):
     nonfinite_frame: Any = None
 
 
-def _num_candidates(cfg: Preset) -> int:
-    return cfg.guidance.nomad_samples if cfg.guidance.strategy == "nomad" else cfg.guidance.num_candidates
-
-
 def _denoiser_config(cfg: Preset):
     """The config of the diffusion policy whose noise the strategy searches over."""
-    if cfg.guidance.strategy != "vanderer_nomad":
+    if strategies.REGISTRY[cfg.guidance.strategy].proposal != "nomad":
         return cfg.policy
     n, p = cfg.nomad, cfg.policy
+    if strategies.REGISTRY[cfg.guidance.strategy].nets == ("nomad",):  # NoMaD alone: nothing to agree with
+        return n
     # the world model is trained on our policy's horizon and context window
     # (and both nets see the same frames)
     mine, theirs = (p.horizon, p.context_frames, cfg.vae.image_size), (n.horizon, n.context_frames, n.image_size)
     if mine != theirs:
-        raise ValueError("strategy 'vanderer_nomad' needs nomad's (horizon, context_frames, image_size) "
+        raise ValueError(f"strategy {cfg.guidance.strategy!r} needs nomad's (horizon, context_frames, image_size) "
                          f"to equal (policy.horizon, policy.context_frames, vae.image_size): {theirs} vs {mine}")
     return n
 
 
-def _rnd_optimizer(cfg: Preset):
-    return optax.adam(cfg.guidance.rnd_lr)
+def latent_context(cfg: Preset) -> jax.Array:
+    """An empty latent cache: (T+1, h, w, c) zeros."""
+    return jnp.zeros((cfg.policy.context_frames, *cfg.vae.latent_shape), jnp.float32)
 
 
-def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
-    """A fresh memory: empty database, N(0, I) distribution, zero calls."""
+def frame_context(cfg: Preset) -> jax.Array:
+    """An empty raw-frame cache for NoMaD's policy: (T+1, S, S, 3) uint8 zeros."""
+    s = cfg.nomad.image_size
+    return jnp.zeros((cfg.nomad.context_frames, s, s, 3), jnp.uint8)
+
+
+def base_memory(cfg: Preset, context=None, own=None) -> Memory:
+    """The memory every strategy starts from: an empty database, an N(0, I) distribution, zero
+    calls, an empty cache (`context`, default the latent one) and the strategy's `own` state.
+    Each strategy's `init_memory` (`strategies.Strategy.init_memory`) builds on it."""
     g = cfg.guidance
     latent_shape = cfg.vae.latent_shape
-    if g.strategy == "rnd":
-        if params.rnd_predictor_init is None:
-            raise ValueError("strategy 'rnd' needs GuidanceParams.rnd_predictor_init and rnd_target")
-        pred = params.rnd_predictor_init
-        opt = _rnd_optimizer(cfg).init(pred)
-    else:
-        pred, opt = None, None
-    visited = visited_valid = None
-    if g.strategy == "oracle_novelty":
-        visited = jnp.zeros((g.visited_capacity, 2), jnp.float32)
-        visited_valid = jnp.zeros((g.visited_capacity,), bool)
-    t1 = cfg.policy.context_frames
-    s = cfg.nomad.image_size
-    raw = jnp.zeros((cfg.nomad.context_frames, s, s, 3), jnp.uint8)
-    lat = jnp.zeros((t1, *latent_shape), jnp.float32)
-    context = {"nomad": raw, "vanderer_nomad": (raw, lat)}.get(g.strategy, lat)
     return Memory(
-        visited=visited,
-        visited_valid=visited_valid,
-        context=context,
-        has_context=jnp.zeros((), bool),
         database=jnp.zeros((g.db_capacity, *latent_shape), jnp.float32),
         valid=jnp.zeros((g.db_capacity,), bool),
         insert_at=jnp.zeros((), jnp.int32),
         cem=cem.init(2 * _denoiser_config(cfg).horizon),
         calls=jnp.zeros((), jnp.int32),
+        context=latent_context(cfg) if context is None else context,
+        has_context=jnp.zeros((), bool),
         db_stride=jnp.asarray(g.db_stride, jnp.int32),
         nonfinite_frames=jnp.zeros((), jnp.int32),
-        rnd_predictor=pred,
-        rnd_opt=opt,
+        own=own,
     )
+
+
+def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
+    """The default `init_memory` of a strategy: the shared memory with the latent cache."""
+    return base_memory(cfg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,7 +235,7 @@ def score_novelty(cfg: Preset, final_latents, memory: Memory, cost: str | None =
     cost = cost or g.cost
     desc = functools.partial(matching.descriptors_for_cost, cost=cost, descriptor=g.descriptor)
     return matching.novelty(desc(final_latents), desc(memory.database), memory.valid, g.top_k(h * w),
-                            cost=cost, stride=g.match_stride)
+                            cost=cost, stride=g.match_stride, pair_batch=g.pair_batch, kernel=g.matching_kernel)
 
 
 def candidate_spread(waypoints):
@@ -367,7 +359,7 @@ def _count_frame(memory: Memory, frame_ok) -> Memory:
     return memory._replace(nonfinite_frames=(memory.nonfinite_frames + (~frame_ok).astype(jnp.int32)))
 
 
-def _keep_finite_context(mem0: Memory, memory: Memory, latents, strategy: str):
+def _keep_finite_context(mem0: Memory, memory: Memory, latents):
     """Non-finite context latents (the frame's encoding diverged) never enter the context: this
     call plans from the previous call's context (zeros before the first finite frame) and the
     cache keeps it. Returns (latents, memory, frame_ok); selects only, so finite frames pass as
@@ -376,7 +368,7 @@ def _keep_finite_context(mem0: Memory, memory: Memory, latents, strategy: str):
     if mem0.context is None:  # no cache: nothing to fall back to but a blank context
         latents = jnp.where(frame_ok, latents, jnp.zeros_like(latents))
         return latents, memory._replace(context=latents), frame_ok
-    prev = mem0.context[1] if strategy == "vanderer_nomad" else mem0.context
+    prev = mem0.context[1] if isinstance(mem0.context, tuple) else mem0.context  # (frames, latents)
     latents = jnp.where(frame_ok, latents, prev)
     context = jax.tree.map(lambda a, b: jnp.where(frame_ok, a, b), memory.context, mem0.context)
     has = jnp.where(frame_ok, memory.has_context, mem0.has_context)
@@ -427,7 +419,7 @@ def prepare(params: GuidanceParams, cfg: Preset, frames, memory: Memory) -> Prep
         memory = m_lat._replace(context=(m_raw.context, m_lat.context))
     else:
         latents, memory = context_latents(params, cfg, frames, memory)
-    latents, memory, frame_ok = _keep_finite_context(mem0, memory, latents, cfg.guidance.strategy)
+    latents, memory, frame_ok = _keep_finite_context(mem0, memory, latents)
     memory = _count_frame(memory, frame_ok)
     if proposal == "nomad":
         c_t = policy.encode_context_nomad(params.nomad, cfg.nomad, memory.context[0])
@@ -473,7 +465,7 @@ def validate_inputs(cfg: Preset, frames, memory: Memory | None = None, newest_on
     `newest_only=True` checks the latent-cache form: (..., S, S, 3), the newest frame only.
     """
     s = cfg.vae.image_size
-    t1 = cfg.nomad.context_frames if cfg.guidance.strategy == "nomad" else cfg.policy.context_frames
+    t1 = _denoiser_config(cfg).context_frames
     shape = tuple(frames.shape)
     if newest_only:
         if shape[-3:] != (s, s, 3):

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from vanderer_jax import cem
-from vanderer_jax.guidance.blocks import (_num_candidates, imagine_final_latents, make_proposer, prepare,
+from vanderer_jax.guidance.blocks import (imagine_final_latents, make_proposer, prepare,
                                           soft_novelty, step_keys)
 from vanderer_jax.guidance.vanderer import execute
 
@@ -18,7 +18,7 @@ def grad(params, cfg, frames, memory, key, **_):
     reported in StepInfo are N draws around it (unscored)."""
     g = cfg.guidance
     keys = step_keys(key)
-    n = _num_candidates(cfg)
+    n = g.num_candidates
     prep = prepare(params, cfg, frames, memory)
     memory = prep.memory
     propose = make_proposer(params, cfg, prep.c_t, keys.chain, n)

@@ -8,6 +8,8 @@ A score is NaN where the prediction it rests on is not finite, +inf where the da
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -44,7 +46,7 @@ def imagined_rnd(params, cfg, prep, memory, env=None, env_state=None, cost=None)
 
     def evaluate(waypoints, key):
         finals = imagine_final_latents(params, cfg, prep.latents, waypoints, key)
-        return _finite_or_nan(finals, rnd_net.rnd_error(params.rnd_target, memory.rnd_predictor, finals))
+        return _finite_or_nan(finals, rnd_net.rnd_error(params.rnd_target, memory.own.predictor, finals))
 
     return evaluate, memory
 
@@ -61,16 +63,29 @@ def rendered_vcm(params, cfg, prep, memory, env=None, env_state=None, cost=None)
     return evaluate, memory
 
 
+class Visited(NamedTuple):
+    """The geometric oracle's own memory: a ring buffer of the car's true positions."""
+
+    positions: jax.Array  # (V, 2) world frame
+    valid: jax.Array  # (V,) bool
+
+
+def init_visited(cfg) -> Visited:
+    v = cfg.guidance.visited_capacity
+    return Visited(jnp.zeros((v, 2), jnp.float32), jnp.zeros((v,), bool))
+
+
 def geometric(params, cfg, prep, memory, env=None, env_state=None, cost=None):
     """Oracle novelty (privileged): the distance of each plan's true end point to the nearest
     position the car has been at (the car's position is remembered at every call)."""
     slot = memory.calls % cfg.guidance.visited_capacity
-    memory = memory._replace(visited=memory.visited.at[slot].set(env_state.info["pose"][:2]),
-                             visited_valid=memory.visited_valid.at[slot].set(True))
+    seen = memory.own
+    seen = Visited(seen.positions.at[slot].set(env_state.info["pose"][:2]), seen.valid.at[slot].set(True))
+    memory = memory._replace(own=seen)
 
     def evaluate(waypoints, key):
         ends = end_poses(env_state.info["pose"], waypoints)
-        return geometric_novelty(ends[:, :2], memory.visited, memory.visited_valid)
+        return geometric_novelty(ends[:, :2], seen.positions, seen.valid)
 
     return evaluate, memory
 

@@ -12,11 +12,22 @@ from vanderer_jax.config import Preset
 from vanderer_jax.guidance.blocks import GuidanceParams, Memory, _check_step_inputs
 
 
+def _resolve(path: str):
+    module, attr = path.split(":")
+    return getattr(importlib.import_module(module), attr)
+
+
 @functools.lru_cache(maxsize=None)
 def step_function(name: str):
     """The step of the strategy `name` (its registry entry's "module:function")."""
-    module, attr = strategies.REGISTRY[name].step.split(":")
-    return getattr(importlib.import_module(module), attr)
+    return _resolve(strategies.REGISTRY[name].step)
+
+
+def init_memory(params: GuidanceParams, cfg: Preset) -> Memory:
+    """The memory of a run's first call of `cfg.guidance.strategy`: an empty database, an
+    N(0, I) distribution, zero calls, an empty context cache and the strategy's own state
+    (its registry entry's `init_memory`)."""
+    return _resolve(strategies.REGISTRY[cfg.guidance.strategy].init_memory)(params, cfg)
 
 
 def guided_step(params: GuidanceParams, cfg: Preset, frames, memory: Memory, key, env=None,

@@ -21,15 +21,15 @@ import jax.numpy as jnp
 
 from vanderer_jax import cem
 from vanderer_jax.guidance import scores
-from vanderer_jax.guidance.blocks import (StepInfo, _num_candidates, _safe_plan, candidate_spread, executed_chain,
-                                          make_proposer, prepare, step_keys)
+from vanderer_jax.guidance.blocks import (StepInfo, _safe_plan, base_memory, candidate_spread, executed_chain,
+                                          frame_context, latent_context, make_proposer, prepare, step_keys)
 
 
 def vanderer(params, cfg, frames, memory, key, env=None, env_state=None, score_fn=None,
              scorer=scores.imagined_vcm, cost=None):
     """One VANDERER call: (waypoints (H, 2), memory, StepInfo)."""
     keys = step_keys(key)
-    n = _num_candidates(cfg)
+    n = cfg.guidance.num_candidates
     prep = prepare(params, cfg, frames, memory)  # context: encode, cache, insert the current view
     propose = make_proposer(params, cfg, prep.c_t, keys.chain, n)  # noise -> the policy's plan
     evaluate, memory = scorer(params, cfg, prep, prep.memory, env, env_state, cost)  # imagine + VCM
@@ -92,3 +92,13 @@ vanderer_nomad = vanderer
 no_frm = functools.partial(vanderer, cost="aligned_l2")
 oracle_wm = functools.partial(vanderer, scorer=scores.rendered_vcm)
 oracle_novelty = functools.partial(vanderer, scorer=scores.geometric)
+
+
+def init_nomad_pair_memory(params, cfg):
+    """vanderer_nomad: NoMaD's policy reads raw frames, the world model and the VCM latents."""
+    return base_memory(cfg, context=(frame_context(cfg), latent_context(cfg)))
+
+
+def init_visited_memory(params, cfg):
+    """oracle_novelty remembers the car's true positions."""
+    return base_memory(cfg, own=scores.init_visited(cfg))
