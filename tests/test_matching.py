@@ -383,16 +383,19 @@ def test_gemm_novelty_equals_reference(cost, stride, integer):
         db[2] = pred[4] + 0.01 * r.standard_normal((8, 8, 4))
     db[5] = np.nan  # garbage in an unused slot
     valid = np.array([True, True, True, False, True, False, True])
-    want = matching._novelty_reference(pred, db, valid, 16, cost, stride, 4)
+    want = matching.novelty(pred, db, valid, 16, cost, stride, pair_batch=4, kernel="direct")
     for pb in (1, 3, 1000):  # tiles of 1 entry, 3 entries (7 padded to 9), all pairs at once
-        got = matching._novelty(pred, db, valid, 16, cost, stride, pb, gemm=True)
+        got = matching.novelty(pred, db, valid, 16, cost, stride, pair_batch=pb, kernel="gemm")
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     prepared = matching.prepare_database(db, valid)
-    np.testing.assert_allclose(matching.novelty_prepared(pred, prepared, 16, cost, stride),
-                               matching.novelty(pred, db, valid, 16, cost, stride), rtol=1e-6)
+    for kernel in ("auto", "gemm", "direct"):
+        np.testing.assert_allclose(matching.novelty_prepared(pred, prepared, 16, cost, stride, kernel=kernel),
+                                   matching.novelty(pred, db, valid, 16, cost, stride, kernel=kernel), rtol=1e-6)
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        matching.novelty(pred, db, valid, 16, cost, stride, kernel="fast")
     bad = pred.copy()
     bad[1, 0, 0, 0] = np.inf
-    out = np.asarray(matching._novelty(bad, db, valid, 16, cost, stride, 4, gemm=True))
+    out = np.asarray(matching.novelty(bad, db, valid, 16, cost, stride, pair_batch=4, kernel="gemm"))
     assert np.isnan(out[1]) and np.isfinite(out[[0, 2, 3, 4]]).all()
 
 

@@ -78,3 +78,25 @@ def test_a_step_composed_from_the_blocks_runs_and_chooses_by_its_score():
     assert int(memory.calls) == 1 and bool(memory.valid[0])  # the blocks inserted the current view
     for name in strategies.NAMES:
         assert callable(guidance.step_function(name))
+
+
+def test_each_strategy_holds_only_its_own_memory():
+    """`init_memory` is the registry's: the shared fields for all, `Memory.own` only where a
+    strategy keeps state of its own (DP-RND's predictor, the geometric oracle's positions), and
+    NoMaD's raw-frame cache only where its policy reads frames."""
+    from vanderer_jax.guidance import scores
+
+    cfg0 = get_preset("tiny")
+    latent = (cfg0.policy.context_frames, *cfg0.vae.latent_shape)
+    frames = (cfg0.nomad.context_frames, cfg0.nomad.image_size, cfg0.nomad.image_size, 3)
+    for name, spec in strategies.REGISTRY.items():
+        cfg = cfg0.replace(guidance={"strategy": name})
+        mem = jax.eval_shape(lambda p, cfg=cfg: guidance.init_memory(p, cfg), pretrained.param_templates(cfg, name))
+        own = {"rnd": baselines.RNDState, "oracle_novelty": scores.Visited}.get(name)
+        assert (mem.own is None) if own is None else isinstance(mem.own, own), name
+        shapes = jax.tree.map(lambda x: tuple(x.shape), mem.context)
+        want = {"nomad": frames, "vanderer_nomad": (frames, latent)}.get(name, latent)
+        assert shapes == want, (name, shapes)
+        assert mem.database.shape == (cfg.guidance.db_capacity, *cfg.vae.latent_shape)
+    with pytest.raises(ValueError, match="init_memory must be 'module:function'"):
+        strategies.Strategy("x", "x", "x", ("policy",), vcm=False, step="m:f", init_memory="nowhere")
