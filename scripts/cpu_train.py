@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -52,6 +53,10 @@ def main(argv=None) -> int:
                         "instead of a fresh init; its checkpoints and log get the suffix _warm")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default: the net's; with --init-from, half of it)")
+    p.add_argument("--export-checkpoint", default=None, metavar="DIR",
+                   help="policy: write the base model's checkpoint as it is now (EMA weights) into DIR, "
+                        "with the other nets of --weights beside it, and stop: a complete weights folder "
+                        "(`--weights DIR` of the experiments) for checking a run in progress")
     p.add_argument("--budget-s", type=float, default=1500.0, help="training wall-clock budget")
     p.add_argument("--weights", default=os.path.join(ROOT, "vanderer_jax", "weights"))
     p.add_argument("--seed", type=int, default=1)
@@ -78,6 +83,14 @@ def main(argv=None) -> int:
     m = C.collect(args.data, towns, args.frames, preset.env, batch=args.batch, seed=args.seed,
                   progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
     log(f"collect: {m['frames']} frames")
+    if args.export_checkpoint:
+        if args.net != "policy":
+            p.error("--export-checkpoint is for --net policy")
+        _, vae_manifest = W.load_weights("vae", pretrained.param_templates(preset, "random").vae,
+                                         weights_dir=args.weights)
+        tc = dataclasses.replace(tr.DEFAULTS["policy"], batch_size=args.batch_size or tr.DEFAULTS["policy"].batch_size,
+                                 seed=args.seed)
+        return export_checkpoint(args, preset, tc, "_warm" if args.init_from else "", m, towns, vae_manifest, log)
     train = ds.load_expert_data(args.data, split="train")
     val = ds.load_expert_data(args.data, split="val")
     log(f"data: {len(train)} train / {len(val)} val frames")
@@ -140,6 +153,49 @@ def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) 
             "device": f"cpu: {cpu_name()} x{os.cpu_count()}", "store_dtype": "float16",
             "vae_sha256": vae_manifest.get("sha256"), **res.info, **(extra or {})}
     return ckpt.save_params(os.path.join(args.weights, f"{name}.msgpack"), tr.params_as_stored(res.params, "float16"), meta)
+
+
+def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) -> int:
+    """The base policy's checkpoint -> `<DIR>/policy.msgpack` (EMA, float16; its manifest says
+    which step of how many), the VAE, NoMaD and world model of `--weights` copied beside it."""
+    import shutil
+
+    import jax
+    import numpy as np
+
+    from vanderer_jax import pretrained
+    from vanderer_jax import weights as W
+    from vanderer_jax.train import trainers as tr
+
+    path = os.path.join(args.data, f"ckpt_policy{run_tag}")
+    if not os.path.exists(path):
+        log(f"no checkpoint at {path}: train first")
+        return 2
+    tmpl = pretrained.param_templates(preset, "random").policy
+    params, _ = W.load_weights("policy", tmpl, weights_dir=args.weights)
+    params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    st, man = tr.load_train_state(path, tr.init_state(params, tc))
+    out = args.export_checkpoint
+    if os.path.abspath(out) == os.path.abspath(args.weights):
+        log("--export-checkpoint must not be --weights: a partial model would replace the shipped one")
+        return 2
+    os.makedirs(out, exist_ok=True)
+    for name in ("vae", "nomad", "world_model"):
+        for ext in (".msgpack", ".json"):
+            src = os.path.join(args.weights, name + ext)
+            if os.path.exists(src):
+                shutil.copyfile(src, os.path.join(out, name + ext))
+    res = tr.StageResult(st.ema, preset.policy, {"steps": int(st.step), "partial": True,
+                                                 "planned_steps": args.steps, "elapsed_s": man.get("elapsed_s")}, None)
+    snap = os.path.join(args.data, "init_policy", "policy.json")
+    extra = {}
+    if run_tag and os.path.exists(snap):
+        with open(snap) as f:
+            extra = {"init_from": {"sha256": json.load(f).get("sha256")}}
+    saved = _save(argparse.Namespace(**{**vars(args), "weights": out}), "policy", res, preset.policy, preset, m,
+                  towns, vae_manifest, extra)
+    log(f"exported the base policy at step {int(st.step)} of {args.steps} -> {saved}")
+    return 0
 
 
 def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, tc, log_path, log, m, towns,

@@ -25,17 +25,8 @@ STRATEGIES = _strategies.NAMES
 # DDPMScheduler step for step), whose per-step noise decides the mode at K = 10.
 SAMPLERS = ("ddim", "ddpm")
 
-COSTS = ("paper", "match_fraction", "unmatched_far", "aligned_l2")
-# What one latent patch is described by when patches are matched (matching.patch_descriptors):
-# "patch" its own c channels (the paper's per-patch descriptor, on our 4-channel latents),
-# "neighbourhood" the c channels of its 3x3 neighbourhood (9c), "position" its channels plus its
-# (row, col) position scaled to [0, POSITION_WEIGHT] (c + 2). MASt3R's descriptors come from a
-# ViT and carry context and position; our VAE latents carry neither.
-DESCRIPTORS = ("patch", "neighbourhood", "position")
-# how the VCM's matching runs (same values): "gemm" the nearest-neighbour searches as GEMMs over
-# tiles of entries, "direct" the per-pair difference kernel, "auto" GEMM for "unmatched_far" and
-# "aligned_l2" and direct for the others (matching.novelty; docs/performance.md has the timings)
-MATCHING_KERNELS = ("auto", "gemm", "direct")
+# the VCM's costs, patch descriptors and matching kernels (vanderer_jax/vocabulary.py)
+from vanderer_jax.vocabulary import COSTS, DESCRIPTORS, MATCHING_KERNELS  # noqa: E402, F401
 # how a vmapped batch of frames is rendered (same pixels): "sequential" one frame after another
 # (its working set stays in cache: the fast way on CPU), "vmap" as one wide array (GPU/TPU),
 # "auto" sequential on the CPU backend and vmap elsewhere

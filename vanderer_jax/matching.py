@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from vanderer_jax.config import COSTS, DESCRIPTORS
+from vanderer_jax.vocabulary import COSTS, DESCRIPTORS, MATCHING_KERNELS
 
 POSITION_WEIGHT = 2.0  # "position" descriptor: (row, col) / (h, w) * this, beside unit-variance channels
 
@@ -588,7 +588,7 @@ def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
 # preset's shape; docs/performance.md). On the H100 the GEMM path is faster only for
 # match_fraction (5.9 vs 7.5 ms): pass kernel="gemm" there.
 GEMM_BY_DEFAULT = ("unmatched_far", "aligned_l2")
-_KERNEL_GEMM = {"auto": None, "gemm": True, "direct": False}
+_KERNEL_GEMM = dict(zip(MATCHING_KERNELS, (None, True, False)))
 
 
 def _use_gemm(cost: str, gemm: bool | None) -> bool:
