@@ -33,6 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import _junctions as J  # noqa: E402
+from vanderer_jax import strategies  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 TOWNS = ("town01", "town02", "town03", "town04", "town05")
@@ -48,10 +49,8 @@ VARIANTS = {
     "no_frm": ("no_frm", {}),
     "rnd": ("rnd", {}),
 }
-NAMES = {"random": "NoMaD*", "vanderer": "VANDERER", "vanderer_paper": "VANDERER (paper's cost)",
-         "greedy": "greedy (w/o guidance)", "rnd": "DP-RND", "no_frm": "w/o FRM",
-         "oracle_wm": "oracle world model (diagnostic)", "oracle_novelty": "oracle novelty (diagnostic)",
-         "oracle_path": "oracle unvisited path cells (diagnostic)"}
+# table labels: the registry's, and one for the variant that is a config
+NAMES = {**{k: strategies.label(k) for k in VARIANTS}, "vanderer_paper": "VANDERER (paper's cost)"}
 
 
 def parse_args(argv=None):
