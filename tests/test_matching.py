@@ -419,8 +419,8 @@ def test_unmatched_far_gemm_minima_against_exact_pairs():
     np.testing.assert_allclose(tile, want, rtol=1e-4, atol=1e-2)  # ~sqrt(eps) |a| near 0
     got = np.asarray(matching.novelty(pred, db, valid, 16, "unmatched_far"))
     np.testing.assert_allclose(got, np_novelty("unmatched_far", pred, db, valid, 16), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(got, matching._novelty_reference(pred, db, valid, 16, "unmatched_far", 1, 4),
-                               rtol=1e-6)
+    np.testing.assert_allclose(got, matching.novelty(pred, db, valid, 16, "unmatched_far", pair_batch=4,
+                                                     kernel="direct"), rtol=1e-6)
     assert got[0] == 0.0 and 0.0 < got[2] < 0.1
 
 
