@@ -168,6 +168,10 @@ def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) ->
     from vanderer_jax.train import trainers as tr
 
     path = os.path.join(args.data, f"ckpt_policy{run_tag}")
+    out = args.export_checkpoint
+    if os.path.abspath(out) == os.path.abspath(args.weights):
+        log("--export-checkpoint must not be --weights: a partial model would replace the shipped one")
+        return 2
     if not os.path.exists(path):
         log(f"no checkpoint at {path}: train first")
         return 2
@@ -175,10 +179,6 @@ def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) ->
     params, _ = W.load_weights("policy", tmpl, weights_dir=args.weights)
     params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
     st, man = tr.load_train_state(path, tr.init_state(params, tc))
-    out = args.export_checkpoint
-    if os.path.abspath(out) == os.path.abspath(args.weights):
-        log("--export-checkpoint must not be --weights: a partial model would replace the shipped one")
-        return 2
     os.makedirs(out, exist_ok=True)
     for name in ("vae", "nomad", "world_model"):
         for ext in (".msgpack", ".json"):
@@ -240,7 +240,8 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         return 3
     _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest, warm)
     ft_steps = args.finetune_steps or max(1, args.steps // 25)
-    ft_tc = dataclasses.replace(tc, lr=tc.lr * tr.FINETUNE_LR_FRAC, warmup_frac=0.0)
+    # the fine-tunes' rate is the net's own base rate's fraction, warm start or not
+    ft_tc = dataclasses.replace(tc, lr=(args.lr or tr.DEFAULTS["policy"].lr) * tr.FINETUNE_LR_FRAC, warmup_frac=0.0)
     for town in towns:
         if time.time() >= deadline:
             log(f"out of budget before the {town} fine-tune; run again to resume")

@@ -4,7 +4,7 @@ Each `Strategy` says what the strategy is called in tables and in `vanderer list
 nets it loads, whether it scores candidates with the visual curiosity module (so that the VCM's
 config fields matter to it), which guidance fields only it reads, its command-line aliases and
 whether its step reads the simulator (the oracles), what turns its noise into plans, and where
-its step function is ("module:function", in `vanderer_jax/guidance/`). `config`, `pretrained`,
+its step function and its memory's initialiser are ("module:function", in `vanderer_jax/guidance/`). `config`, `pretrained`,
 `sweep`, `guidance`, the CLI and `experiments/` look strategies up here instead of keeping their
 own tables.
 

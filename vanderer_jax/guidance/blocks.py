@@ -86,10 +86,11 @@ class StepInfo(NamedTuple):
 
 def _denoiser_config(cfg: Preset):
     """The config of the diffusion policy whose noise the strategy searches over."""
-    if strategies.REGISTRY[cfg.guidance.strategy].proposal != "nomad":
+    spec = strategies.REGISTRY[cfg.guidance.strategy]
+    if spec.proposal != "nomad":
         return cfg.policy
     n, p = cfg.nomad, cfg.policy
-    if strategies.REGISTRY[cfg.guidance.strategy].nets == ("nomad",):  # NoMaD alone: nothing to agree with
+    if "world_model" not in spec.nets:  # NoMaD alone: no world model to agree with
         return n
     # the world model is trained on our policy's horizon and context window
     # (and both nets see the same frames)
