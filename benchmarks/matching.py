@@ -13,6 +13,7 @@ Not a test. Writes a JSON next to the printed table:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import socket
@@ -76,8 +77,8 @@ def main(argv=None) -> int:
     p.add_argument("--preset-shape", choices=["cpu", "paper"], default=None,
                    help="N, M of the cpu preset's guided step (16, 128) or the paper's (32, 256)")
     p.add_argument("--compare-reference", action="store_true",
-                   help="also time matching._novelty_reference (the per-pair kernel, i.e. novelty before "
-                        "issue #8) and the GEMM path (gemm=True), interleaved with the default "
+                   help="also time the per-pair kernel (kernel='direct', i.e. novelty before issue #8) "
+                        "and the GEMM path (kernel='gemm'), interleaved with the default "
                         "dispatch in one process")
     p.add_argument("--out", default=None, help="JSON path (default benchmarks/results/matching_<host>.json)")
     args = p.parse_args(argv)
@@ -137,10 +138,9 @@ def main(argv=None) -> int:
             pb = args.pair_batch or matching.default_pair_batch(cost, *shape)
             pb = min(pb, args.n * args.m)
             fns = {"default": compiled}
-            for name, f in (("reference", lambda p_, d_, v_, cost=cost: matching._novelty_reference(
-                                p_, d_, v_, k, cost, args.stride, pb)),  # the kernel before issue #8
-                            ("gemm", lambda p_, d_, v_, cost=cost: matching._novelty(
-                                p_, d_, v_, k, cost, args.stride, pb, gemm=True))):
+            for name, kernel in (("reference", "direct"), ("gemm", "gemm")):  # direct: the kernel before issue #8
+                f = functools.partial(matching.novelty, top_k=k, cost=cost, stride=args.stride, pair_batch=pb,
+                                      kernel=kernel)
                 t0 = time.perf_counter()
                 fns[name] = jax.jit(f).lower(*xs).compile()
                 variants[name] = dict(compile_s=time.perf_counter() - t0, ms=[])
