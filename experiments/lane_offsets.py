@@ -46,52 +46,13 @@ from tqdm.auto import tqdm  # noqa: E402
 
 from _junctions import write_results  # noqa: E402
 from junction_passes import CLASSES, DISC_MARGIN_M, arclength, passes  # noqa: E402
+from vanderer_jax.data.recovery import LANE_STEP_M, MATCH_DEG, MATCH_M, lane_points, match  # noqa: E402
 from vanderer_jax.env import towns  # noqa: E402
 
-LANE_STEP_M = 0.5
-MATCH_DEG = 45.0
-MATCH_M = 3.0
 MIN_STEP_M = 0.05
 HEAD_STEPS = 4  # heading from positions this many steps either side
 APPROACH_M = 30.0
-CHUNK = 200  # samples per nearest-point block (only lane points near the block are compared)
 CAPSULE_R, CAPSULE_HALF = towns.CAR_WIDTH / 2, towns.CAR_LENGTH / 2 - towns.CAR_WIDTH / 2
-
-
-def lane_points(town):
-    """Lanes resampled at LANE_STEP_M: points (P, 2), unit tangents (P, 2), rightmost lane (P,)."""
-    pts, tan, right = [], [], []
-    for i, pl in enumerate(town.lane_polylines):
-        p = towns._resample(np.asarray(pl, np.float64), LANE_STEP_M)
-        pts.append(p)
-        tan.append(towns._tangents(p))
-        rightmost = town.lane_index[i] == town.edge_lanes[town.lane_road[i]] - 1
-        right.append(np.full(len(p), bool(rightmost)))
-    return np.concatenate(pts), np.concatenate(tan), np.concatenate(right)
-
-
-def match(xy, head, pts, tan):
-    """Nearest same-direction lane point of each sample: (index or -1, distance, offset, heading
-    error in degrees); offset + = right of the lane, error + = heading turned right."""
-    n = len(xy)
-    idx, dist = np.full(n, -1), np.full(n, np.inf)
-    cos_max = math.cos(math.radians(MATCH_DEG))
-    for a in range(0, n, CHUNK):
-        q, h = xy[a:a + CHUNK], head[a:a + CHUNK]
-        lo, hi = q.min(0) - MATCH_M - 1.0, q.max(0) + MATCH_M + 1.0
-        near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
-        if not len(near):
-            continue
-        d = np.linalg.norm(q[:, None] - pts[near][None], axis=-1)
-        d[h @ tan[near].T < cos_max] = np.inf
-        k = d.argmin(1)
-        dist[a:a + CHUNK] = d[np.arange(len(q)), k]
-        idx[a:a + CHUNK] = np.where(np.isfinite(dist[a:a + CHUNK]), near[k], -1)
-    t = tan[np.maximum(idx, 0)]
-    rel = xy - pts[np.maximum(idx, 0)]
-    offset = rel[:, 0] * t[:, 1] - rel[:, 1] * t[:, 0]  # onto the right normal (t_y, -t_x)
-    err = -np.degrees(np.arctan2(t[:, 0] * head[:, 1] - t[:, 1] * head[:, 0], (t * head).sum(1)))
-    return idx, dist, offset, err
 
 
 def run_samples(xy, town, lanes):

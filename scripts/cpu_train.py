@@ -51,6 +51,10 @@ def main(argv=None) -> int:
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="policy: start the base model from DIR/policy.msgpack (a warm start on new data) "
                         "instead of a fresh init; its checkpoints and log get the suffix _warm")
+    p.add_argument("--recovery-length", type=float, default=0.0, metavar="M",
+                   help="policy: recovery labels (data/recovery.py): the future waypoints' lateral offsets "
+                        "decay to the lane centre as exp(-s / M) instead of drifting with the injected noise "
+                        "(0: the driven poses); checkpoints and log get the suffix _recM")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default: the net's; with --init-from, half of it)")
     p.add_argument("--export-checkpoint", default=None, metavar="DIR",
@@ -90,7 +94,7 @@ def main(argv=None) -> int:
                                          weights_dir=args.weights)
         tc = dataclasses.replace(tr.DEFAULTS["policy"], batch_size=args.batch_size or tr.DEFAULTS["policy"].batch_size,
                                  seed=args.seed)
-        return export_checkpoint(args, preset, tc, "_warm" if args.init_from else "", m, towns, vae_manifest, log)
+        return export_checkpoint(args, preset, tc, _run_tag(args), m, towns, vae_manifest, log)
     train = ds.load_expert_data(args.data, split="train")
     val = ds.load_expert_data(args.data, split="val")
     log(f"data: {len(train)} train / {len(val)} val frames")
@@ -104,7 +108,7 @@ def main(argv=None) -> int:
     base_tc = tr.DEFAULTS[args.net]
     lr = args.lr or (base_tc.lr * WARM_START_LR_FRAC if args.init_from else base_tc.lr)
     tc = dataclasses.replace(base_tc, batch_size=args.batch_size or base_tc.batch_size, seed=args.seed, lr=lr)
-    run_tag = "_warm" if args.init_from else ""
+    run_tag = _run_tag(args)
     log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
     if args.net in ("world_model", "policy"):
         # the latents are kept beside the data (per VAE and data hash): a resumed run skips encoding
@@ -139,6 +143,11 @@ def main(argv=None) -> int:
     log(f"{args.net}: {res.info.get('steps')} steps, final loss {res.info.get('final_loss')}, "
         f"val {res.info.get('val_loss')} -> {path}")
     return 0
+
+
+def _run_tag(args) -> str:
+    """What tells this run's checkpoints and log from another's on the same data."""
+    return ("_warm" if args.init_from else "") + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -208,11 +217,24 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
     from vanderer_jax import weights as W
     from vanderer_jax.train import trainers as tr
 
+    futures, labels = {}, {}
+    if args.recovery_length:
+        from vanderer_jax.data import recovery
+
+        h = preset.policy.horizon
+        for split, d in (("train", train), ("val", val)):
+            futures[split], rel = recovery.recovery_futures(d.poses, d.drive, d.step, d.town, d.town_names, h,
+                                                            args.recovery_length)
+            labels[f"relabelled_{split}"] = round(float(rel.mean()), 4)
+        labels["recovery_length_m"] = args.recovery_length
+        log(f"recovery labels (length {args.recovery_length:g} m): {labels}")
+
     def stage(name, steps, **kw):
         ckpt_path = os.path.join(args.data, f"ckpt_{name}{run_tag}")
         res = tr.train_policy_net("policy", train, val, lat_train, lat_val, preset.policy, vcfg.latent_shape,
                                   steps=steps, deadline=deadline, ckpt_path=ckpt_path, log_path=log_path,
-                                  progress=args.progress, log=log, seed=args.seed, **kw)
+                                  progress=args.progress, log=log, seed=args.seed,
+                                  futures_train=futures.get("train"), futures_val=futures.get("val"), **kw)
         done = res.info.get("steps", 0) >= steps
         log(f"{name}: step {res.info.get('steps')} of {steps}, loss {res.info.get('final_loss')}, "
             f"val {res.info.get('val_loss')}" + ("" if done else " (stopped by the budget; run again to resume)"))
@@ -235,6 +257,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         init = jax.tree.map(lambda x: x.astype("float32") if x.dtype == "float16" else x, init)
         warm = {"init_from": {"sha256": man.get("sha256"), "steps": man.get("steps"), "epochs": man.get("epochs"),
                               "data_hash": man.get("data_hash"), "town_hash": man.get("town_hash")}}
+    warm = {**warm, **labels}
     base, done = stage("policy", args.steps, tc=tc, init=init)
     if not done:
         return 3

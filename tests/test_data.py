@@ -412,3 +412,55 @@ def test_collect_is_resumable_and_deterministic(tmp_path):
     with pytest.raises(ValueError, match="seed"):
         col.collect(part, ["town01"], 10, EnvConfig(image_size=8), batch=4, calls=16, seed=4,
                     env=KinematicEnv(["town01"], EnvConfig(image_size=8)), progress=False)
+
+
+def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
+    """Poses along a long lane of town01 with a sinusoidal sideways offset: every window that
+    starts on the open road gets future waypoints whose offset is o_0 exp(-s_k / L) (measured by
+    the lane matcher), at the same progress along the lane; a window that starts in a junction,
+    and every label through `sample_policy_batch(futures=None)`, keeps the driven poses."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town01")
+    lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    pts = towns._resample(np.asarray(lane, np.float64), 5.0)
+    tan = towns._tangents(pts)
+    n = len(pts)
+    s = 5.0 * np.arange(n)
+    offset = 0.4 * np.sin(s / 23.0) + 0.1
+    xy = pts + offset[:, None] * np.stack([tan[:, 1], -tan[:, 0]], 1)
+    poses = np.concatenate([xy, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
+    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    fut, relabel = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0)
+    assert fut.shape == (n, 9, 3) and relabel.any() and not relabel.all()  # the lane ends at junctions
+    lp, lt, _ = recovery.lane_points(town)
+
+    def lane_offset(p):
+        return recovery.match(p[:, :2].astype(np.float64), np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], 1), lp, lt)[2]
+
+    ok, _, _ = recovery._open_road_offsets(poses.astype(np.float64), town)
+    whole = [i for i in range(n - 8) if ok[i:i + 9].all()]
+    assert len(whole) >= 5
+    o0 = lane_offset(poses)
+    for k in (1, 3, 8):
+        got = lane_offset(fut[whole, k])
+        dist = np.array([np.linalg.norm(np.diff(poses[i:i + k + 1, :2], axis=0), axis=1).sum() for i in whole])
+        np.testing.assert_allclose(got, o0[whole] * np.exp(-dist / 5.0), atol=0.02)
+        along = np.sum((fut[whole, k, :2] - poses[[i + k for i in whole], :2]) * tan[[i + k for i in whole]], axis=1)
+        np.testing.assert_allclose(along, 0.0, atol=1e-3)  # moved sideways only
+    for i in np.flatnonzero(~relabel[: n - 8]):
+        np.testing.assert_array_equal(fut[i], poses[i:i + 9])
+    np.testing.assert_array_equal(fut[:, 0], poses)
+    with pytest.raises(ValueError, match="length_m"):
+        recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 0.0)
+    # the sampler reads the label windows when given them, the driven poses otherwise
+    pcfg = get_preset("tiny").policy
+    obs = np.zeros((n, 2), np.float32)
+    index = ds.window_index(drive, step, pcfg.context_frames, pcfg.horizon)
+    key = jax.random.key(0)
+    _, a_driven = ds.sample_policy_batch(key, obs, poses, index, 16, pcfg)
+    driven = poses[np.minimum(np.arange(n)[:, None] + np.arange(9)[None], n - 1)]
+    _, a_same = ds.sample_policy_batch(key, obs, poses, index, 16, pcfg, futures=driven)
+    _, a_rec = ds.sample_policy_batch(key, obs, poses, index, 16, pcfg, futures=fut)
+    np.testing.assert_allclose(a_same, a_driven, atol=1e-6)
+    assert not np.allclose(a_rec, a_driven)

@@ -314,14 +314,19 @@ def _gather_context(obs, i, context_frames: int):
     return obs[i[:, None] + offs]  # (B, C, ...)
 
 
-def sample_policy_batch(key, obs, poses, index, batch_size: int, pcfg):
+def sample_policy_batch(key, obs, poses, index, batch_size: int, pcfg, futures=None):
     """Random policy samples. obs (N, ...) frames or latents, poses (N, 3), index (M,) from
-    `window_index(..., pcfg.context_frames, >= pcfg.horizon)`. Returns
-    (context (B, C, ...) oldest first, actions (B, H, 2) normalised)."""
+    `window_index(..., pcfg.context_frames, >= pcfg.horizon)`. The labels are the next
+    `horizon` poses, or, if `futures` (N, >= horizon + 1, 3) is given, each frame's own label
+    window (`recovery.recovery_futures`). Returns (context (B, C, ...) oldest first, actions
+    (B, H, 2) normalised)."""
     j = jax.random.randint(key, (batch_size,), 0, index.shape[0])
     i = index[j]
     ctx = _gather_context(obs, i, pcfg.context_frames)
-    fut = poses[i[:, None] + jnp.arange(0, pcfg.horizon + 1)]
+    if futures is None:
+        fut = poses[i[:, None] + jnp.arange(0, pcfg.horizon + 1)]
+    else:
+        fut = futures[i, : pcfg.horizon + 1]
     return ctx, policy_actions(fut, pcfg)
 
 

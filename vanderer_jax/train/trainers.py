@@ -400,15 +400,19 @@ def vae_task(vae_cfg, frames, key, tc: TrainConfig):
     return params, loss_fn, sample_fn, {"frames": _dev(frames)}
 
 
-def window_data(obs, poses, index, fixed_len: int | None = None):
+def window_data(obs, poses, index, fixed_len: int | None = None, futures=None):
     """Device pytree for window samplers; `fixed_len` resizes the index (cyclically) to a fixed
-    length so that tasks over different subsets reuse one compiled chunk."""
+    length so that tasks over different subsets reuse one compiled chunk. `futures` (N, H+1, 3):
+    per-frame label windows (recovery labels) in place of the next poses."""
     index = np.asarray(index, np.int32)
     if index.size == 0:
         raise ValueError("no complete windows (context + horizon) in this data; collect longer drives")
     if fixed_len is not None and index.size != fixed_len:
         index = np.resize(index, fixed_len)
-    return {"obs": _dev(obs), "poses": _dev(np.asarray(poses, np.float32)), "index": _dev(index)}
+    out = {"obs": _dev(obs), "poses": _dev(np.asarray(poses, np.float32)), "index": _dev(index)}
+    if futures is not None:
+        out["futures"] = _dev(np.asarray(futures, np.float32))
+    return out
 
 
 def policy_task(pcfg, latent_shape, key, tc: TrainConfig, init=None):
@@ -421,7 +425,8 @@ def policy_task(pcfg, latent_shape, key, tc: TrainConfig, init=None):
         return policy.policy_loss(p, pcfg, batch[0], batch[1], k)
 
     def sample_fn(data, k):
-        return ds.sample_policy_batch(k, data["obs"], data["poses"], data["index"], tc.batch_size, pcfg)
+        return ds.sample_policy_batch(k, data["obs"], data["poses"], data["index"], tc.batch_size, pcfg,
+                                      futures=data.get("futures"))
 
     return params, loss_fn, sample_fn
 
@@ -552,10 +557,11 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
                      cfg, latent_shape=None, *, init=None, town: str | None = None,
                      tc: TrainConfig | None = None, steps=None, budget_s=None, deadline=None,
                      ckpt_path=None, log_path=None, progress=True, log=print, seed: int = 0,
-                     cache: dict | None = None, resume: bool = True):
+                     cache: dict | None = None, resume: bool = True, futures_train=None, futures_val=None):
     """Train `kind` = "policy" (our DP; obs = latents) or "nomad" (obs = uint8 frames) on the
-    windows of `train` (of one `town` for a fine-tune, starting from `init`).
-    Returns a StageResult."""
+    windows of `train` (of one `town` for a fine-tune, starting from `init`); `futures_*`
+    (N, H+1, 3): per-frame label windows (`data.recovery.recovery_futures`) in place of the
+    driven poses. Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
     tc = tc or DEFAULTS[kind]
@@ -568,7 +574,7 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         params, lf, sf = nomad_task(cfg, key, tc, init=init)
     idx_all = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
     idx = _town_windows(train, idx_all, town)
-    data = window_data(obs_train, train.poses, idx, fixed_len=idx_all.size)
+    data = window_data(obs_train, train.poses, idx, fixed_len=idx_all.size, futures=futures_train)
     vdata = None
     if val is not None and len(val):
         vidx_all = ds.window_index(val.drive, val.step, cfg.context_frames, cfg.horizon)
@@ -577,7 +583,7 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         except ValueError:
             vidx = np.zeros((0,), np.int32)
         if vidx.size:
-            vdata = window_data(obs_val, val.poses, vidx, fixed_len=vidx_all.size)
+            vdata = window_data(obs_val, val.poses, vidx, fixed_len=vidx_all.size, futures=futures_val)
     name = kind if town is None else f"{kind}_{town}"
     r = fit(name, params, lf, sf, data, tc, steps=steps, budget_s=budget_s, deadline=deadline,
             val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,

@@ -1,0 +1,122 @@
+"""Recovery labels for noise-injected expert data (DART's idea: label a perturbed state with what
+the expert would do there, not with what the perturbation made it do).
+
+With `ExpertConfig.lateral_noise_m` the expert follows a route shifted sideways by a smooth random
+offset, so the training frames show the car off the lane centre. The car's own future poses,
+though, keep drifting with that offset: on the collected data each future waypoint's offset
+regresses on the current one with slope 0.88 one call ahead and 0.28 eight calls ahead, with a
+residual spread as large as the offset itself (0.28 m), so a policy that imitates them learns to
+wander as the noise did. `recovery_futures` keeps each window's along-road progress and replaces
+the lateral offset of its future waypoints by the current one decaying towards the lane centre,
+o_k = o_0 exp(-s_k / length_m) (s_k: distance driven to waypoint k): the expert's way back.
+
+A window is relabelled when its current pose lies on the open road (a same-direction lane within
+MATCH_M, farther than node radius + DISC_MARGIN_M from every junction node). Its waypoints up to
+the first one that does not (the way into a junction, where no single lane centre applies) get
+the recovered offsets; the later ones keep their driven shape, moved by the last relabelled
+waypoint's shift, so that the path stays continuous. Windows that start in a junction keep the
+driven poses.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+MATCH_DEG = 45.0  # a lane counts for a pose if its direction is within this of the pose's heading
+MATCH_M = 3.0  # ... and its centre line within this distance
+DISC_MARGIN_M = 2.0  # "open road": farther than node radius + this from every junction node
+LANE_STEP_M = 0.5  # lane centre lines resampled at this spacing for the nearest-point search
+_CHUNK = 200  # poses per nearest-point block (only lane points near the block are compared)
+
+
+def lane_points(town):
+    """Lanes resampled at LANE_STEP_M: points (P, 2), unit tangents (P, 2), rightmost lane (P,)."""
+    from vanderer_jax.env import towns
+
+    pts, tan, right = [], [], []
+    for i, pl in enumerate(town.lane_polylines):
+        p = towns._resample(np.asarray(pl, np.float64), LANE_STEP_M)
+        pts.append(p)
+        tan.append(towns._tangents(p))
+        rightmost = town.lane_index[i] == town.edge_lanes[town.lane_road[i]] - 1
+        right.append(np.full(len(p), bool(rightmost)))
+    return np.concatenate(pts), np.concatenate(tan), np.concatenate(right)
+
+
+def match(xy, head, pts, tan):
+    """Nearest same-direction lane point of each pose (xy (n, 2), unit heading (n, 2)): (index or
+    -1, distance, offset, heading error in degrees); offset + = right of the lane (along the right
+    normal (t_y, -t_x)), error + = heading turned right."""
+    n = len(xy)
+    idx, dist = np.full(n, -1), np.full(n, np.inf)
+    cos_max = math.cos(math.radians(MATCH_DEG))
+    for a in range(0, n, _CHUNK):
+        q, h = xy[a:a + _CHUNK], head[a:a + _CHUNK]
+        lo, hi = q.min(0) - MATCH_M - 1.0, q.max(0) + MATCH_M + 1.0
+        near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+        if not len(near):
+            continue
+        d = np.linalg.norm(q[:, None] - pts[near][None], axis=-1)
+        d[h @ tan[near].T < cos_max] = np.inf
+        k = d.argmin(1)
+        dist[a:a + _CHUNK] = d[np.arange(len(q)), k]
+        idx[a:a + _CHUNK] = np.where(np.isfinite(dist[a:a + _CHUNK]), near[k], -1)
+    t = tan[np.maximum(idx, 0)]
+    rel = xy - pts[np.maximum(idx, 0)]
+    offset = rel[:, 0] * t[:, 1] - rel[:, 1] * t[:, 0]
+    err = -np.degrees(np.arctan2(t[:, 0] * head[:, 1] - t[:, 1] * head[:, 0], (t * head).sum(1)))
+    return idx, dist, offset, err
+
+
+def _open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose: whether it is on the open road with a lane matched, its offset, the lane's right normal."""
+    pts, tan, _ = lane_points(town)
+    xy = np.asarray(poses[:, :2], np.float64)
+    head = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], 1).astype(np.float64)
+    idx, dist, offset, _ = match(xy, head, pts, tan)
+    nodes, radius = np.asarray(town.nodes, np.float64), np.asarray(town.node_radius, np.float64)
+    d_node = np.linalg.norm(xy[:, None] - nodes[None], axis=-1)
+    ok = (idx >= 0) & (dist <= MATCH_M) & np.all(d_node > radius + DISC_MARGIN_M, axis=1)
+    t = tan[np.maximum(idx, 0)]
+    return ok, offset, np.stack([t[:, 1], -t[:, 0]], 1)
+
+
+def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float):
+    """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
+    with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module
+    docstring), and (N,) bool: the window was relabelled. Frames without `horizon` later frames of
+    the same drive get their window clamped to the drive's end (no window index points at them)."""
+    from vanderer_jax.env import towns as towns_mod
+
+    if not length_m > 0:
+        raise ValueError(f"length_m must be > 0, got {length_m!r}")
+    poses = np.asarray(poses, np.float64)
+    drive, step = np.asarray(drive), np.asarray(step, np.int64)
+    n = len(poses)
+    ok = np.zeros(n, bool)
+    offset = np.zeros(n)
+    normal = np.zeros((n, 2))
+    for tid, name in enumerate(town_names):
+        sel = np.flatnonzero(np.asarray(town) == tid)
+        if len(sel):
+            ok[sel], offset[sel], normal[sel] = _open_road_offsets(poses[sel], towns_mod.get_town(name))
+    k = np.arange(horizon + 1)
+    j = np.minimum(np.arange(n)[:, None] + k[None], n - 1)  # (N, H+1)
+    same = (drive[j] == drive[:, None]) & (step[j] - step[:, None] == k[None])
+    step_len = np.zeros(n)
+    step_len[1:] = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+    s = np.cumsum(step_len)
+    dist = s[j] - s[:, None]  # distance driven from the current pose to each waypoint
+    lead = np.cumprod(same & ok[j], axis=1).astype(bool)  # waypoints before the first off-road one
+    relabel = lead[:, 0]
+    shift = np.where(lead, offset[:, None] * np.exp(-dist / float(length_m)) - offset[j], 0.0)
+    vec = shift[..., None] * normal[j]  # (N, H+1, 2) the sideways moves
+    last = np.maximum(lead.sum(1) - 1, 0)  # the last relabelled waypoint
+    carried = vec[np.arange(n), last]  # moves the rest of the window along with it
+    vec = np.where(lead[..., None], vec, np.where(relabel[:, None, None], carried[:, None], 0.0))
+    vec[:, 0] = 0.0  # the current pose is where the car is
+    fut = poses[j].copy()
+    fut[..., :2] += vec
+    return fut.astype(np.float32), relabel
