@@ -151,6 +151,16 @@ def test_policy_trainer_few_steps(synth):
     p, lf, sf = tr.policy_task(TINY.policy, TINY.vae.latent_shape, jax.random.PRNGKey(0), TC)
     r = tr.fit("policy", p, lf, sf, tr.window_data(lat, po, idx), TC, steps=10, progress=False)
     _finite_and_not_worse(r)
+    # label windows equal to the driven poses train the same net; other labels another one
+    n = po.shape[0]
+    driven = po[np.minimum(np.arange(n)[:, None] + np.arange(9)[None], n - 1)]
+    same = tr.fit("policy", p, lf, sf, tr.window_data(lat, po, idx, futures=driven), TC, steps=10, progress=False)
+    moved = driven.copy()
+    moved[:, 1:, 1] += 0.5
+    other = tr.fit("policy", p, lf, sf, tr.window_data(lat, po, idx, futures=moved), TC, steps=10, progress=False)
+    leaves = lambda r_: jax.tree.leaves(r_.params)  # noqa: E731
+    assert all(np.array_equal(a, b) for a, b in zip(leaves(r), leaves(same)))
+    assert not all(np.array_equal(a, b) for a, b in zip(leaves(r), leaves(other)))
 
 
 def test_world_model_trainer_few_steps(synth):
