@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from typing import ClassVar, Literal
 
 from vanderer_jax import strategies as _strategies
+# the VCM's costs, patch descriptors and matching kernels (vocabulary.py, shared with matching.py)
+from vanderer_jax.vocabulary import COSTS, DESCRIPTORS, MATCHING_KERNELS  # noqa: F401
 
 # The strategies (vanderer_jax/strategies.py declares each: label, nets, the fields it reads)
 STRATEGIES = _strategies.NAMES
@@ -25,8 +27,6 @@ STRATEGIES = _strategies.NAMES
 # DDPMScheduler step for step), whose per-step noise decides the mode at K = 10.
 SAMPLERS = ("ddim", "ddpm")
 
-# the VCM's costs, patch descriptors and matching kernels (vanderer_jax/vocabulary.py)
-from vanderer_jax.vocabulary import COSTS, DESCRIPTORS, MATCHING_KERNELS  # noqa: E402, F401
 # how a vmapped batch of frames is rendered (same pixels): "sequential" one frame after another
 # (its working set stays in cache: the fast way on CPU), "vmap" as one wide array (GPU/TPU),
 # "auto" sequential on the CPU backend and vmap elsewhere
