@@ -42,7 +42,7 @@ def window_offsets(d: ds.ExpertData, futures: np.ndarray) -> np.ndarray:
             continue
         town = towns.get_town(name)
         w = futures[sel].reshape(-1, 3).astype(np.float64)
-        ok, off, _ = recovery._open_road_offsets(w, town)
+        ok, off, _ = recovery.open_road_offsets(w, town)
         ok, off = ok.reshape(len(sel), HORIZON + 1), off.reshape(len(sel), HORIZON + 1)
         out.append(off[ok.all(1)])
     return np.concatenate(out)

@@ -92,9 +92,7 @@ def main(argv=None) -> int:
             p.error("--export-checkpoint is for --net policy")
         _, vae_manifest = W.load_weights("vae", pretrained.param_templates(preset, "random").vae,
                                          weights_dir=args.weights)
-        tc = dataclasses.replace(tr.DEFAULTS["policy"], batch_size=args.batch_size or tr.DEFAULTS["policy"].batch_size,
-                                 seed=args.seed)
-        return export_checkpoint(args, preset, tc, _run_tag(args), m, towns, vae_manifest, log)
+        return export_checkpoint(args, preset, _train_config(args), _run_tag(args), m, towns, vae_manifest, log)
     train = ds.load_expert_data(args.data, split="train")
     val = ds.load_expert_data(args.data, split="val")
     log(f"data: {len(train)} train / {len(val)} val frames")
@@ -105,9 +103,7 @@ def main(argv=None) -> int:
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)
     if args.init_from and args.net != "policy":
         p.error("--init-from is for --net policy")
-    base_tc = tr.DEFAULTS[args.net]
-    lr = args.lr or (base_tc.lr * WARM_START_LR_FRAC if args.init_from else base_tc.lr)
-    tc = dataclasses.replace(base_tc, batch_size=args.batch_size or base_tc.batch_size, seed=args.seed, lr=lr)
+    tc = _train_config(args)
     run_tag = _run_tag(args)
     log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
     if args.net in ("world_model", "policy"):
@@ -145,6 +141,27 @@ def main(argv=None) -> int:
     return 0
 
 
+def _train_config(args):
+    """The net's TrainConfig with this run's batch size, seed and peak rate (half the net's after
+    `--init-from`, unless `--lr`)."""
+    from vanderer_jax.train import trainers as tr
+
+    base = tr.DEFAULTS[args.net]
+    lr = args.lr or (base.lr * WARM_START_LR_FRAC if args.init_from else base.lr)
+    return dataclasses.replace(base, batch_size=args.batch_size or base.batch_size, seed=args.seed, lr=lr)
+
+
+def _load_policy(preset, weights_dir):
+    """(float32 params, manifest) of `weights_dir/policy.msgpack`."""
+    from vanderer_jax import pretrained
+    from vanderer_jax import weights as W
+    from vanderer_jax.train import trainers as tr
+
+    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy,
+                                 weights_dir=weights_dir)
+    return tr.cast_floats(params, "float32"), man
+
+
 def _run_tag(args) -> str:
     """What tells this run's checkpoints and log from another's on the same data."""
     return ("_warm" if args.init_from else "") + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
@@ -169,11 +186,6 @@ def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) ->
     which step of how many), the VAE, NoMaD and world model of `--weights` copied beside it."""
     import shutil
 
-    import jax
-    import numpy as np
-
-    from vanderer_jax import pretrained
-    from vanderer_jax import weights as W
     from vanderer_jax.train import trainers as tr
 
     path = os.path.join(args.data, f"ckpt_policy{run_tag}")
@@ -184,9 +196,7 @@ def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) ->
     if not os.path.exists(path):
         log(f"no checkpoint at {path}: train first")
         return 2
-    tmpl = pretrained.param_templates(preset, "random").policy
-    params, _ = W.load_weights("policy", tmpl, weights_dir=args.weights)
-    params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    params, _ = _load_policy(preset, args.weights)  # the structure to read the checkpoint into
     st, man = tr.load_train_state(path, tr.init_state(params, tc))
     os.makedirs(out, exist_ok=True)
     for name in ("vae", "nomad", "world_model"):
@@ -211,10 +221,6 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
                            vae_manifest, run_tag="") -> int:
     """The base policy to `--steps` (from `--init-from`'s policy if given), then one fine-tune per
     town; every stage checkpointed and resumed, its weights written once it is complete."""
-    import jax
-
-    from vanderer_jax import pretrained
-    from vanderer_jax import weights as W
     from vanderer_jax.train import trainers as tr
 
     futures, labels = {}, {}
@@ -252,9 +258,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
             for f in ("policy.msgpack", "policy.json"):
                 shutil.copyfile(os.path.join(args.init_from, f), os.path.join(snap + ".tmp", f))
             os.replace(snap + ".tmp", snap)
-        tmpl = pretrained.param_templates(preset, "random").policy
-        init, man = W.load_weights("policy", tmpl, weights_dir=snap)
-        init = jax.tree.map(lambda x: x.astype("float32") if x.dtype == "float16" else x, init)
+        init, man = _load_policy(preset, snap)
         warm = {"init_from": {"sha256": man.get("sha256"), "steps": man.get("steps"), "epochs": man.get("epochs"),
                               "data_hash": man.get("data_hash"), "town_hash": man.get("town_hash")}}
     warm = {**warm, **labels}

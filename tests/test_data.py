@@ -438,7 +438,7 @@ def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
     def lane_offset(p):
         return recovery.match(p[:, :2].astype(np.float64), np.stack([np.cos(p[:, 2]), np.sin(p[:, 2])], 1), lp, lt)[2]
 
-    ok, _, _ = recovery._open_road_offsets(poses.astype(np.float64), town)
+    ok, _, _ = recovery.open_road_offsets(poses.astype(np.float64), town)
     whole = [i for i in range(n - 8) if ok[i:i + 9].all()]
     assert len(whole) >= 5
     o0 = lane_offset(poses)

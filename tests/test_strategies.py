@@ -89,7 +89,7 @@ def test_each_strategy_holds_only_its_own_memory():
     cfg0 = get_preset("tiny")
     latent = (cfg0.policy.context_frames, *cfg0.vae.latent_shape)
     frames = (cfg0.nomad.context_frames, cfg0.nomad.image_size, cfg0.nomad.image_size, 3)
-    for name, spec in strategies.REGISTRY.items():
+    for name in strategies.NAMES:
         cfg = cfg0.replace(guidance={"strategy": name})
         mem = jax.eval_shape(lambda p, cfg=cfg: guidance.init_memory(p, cfg), pretrained.param_templates(cfg, name))
         own = {"rnd": baselines.RNDState, "oracle_novelty": scores.Visited}.get(name)

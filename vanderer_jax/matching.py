@@ -588,7 +588,8 @@ def _tile_shape(N: int, M: int, pair_batch: int) -> tuple[int, int]:
 # preset's shape; docs/performance.md). On the H100 the GEMM path is faster only for
 # match_fraction (5.9 vs 7.5 ms): pass kernel="gemm" there.
 GEMM_BY_DEFAULT = ("unmatched_far", "aligned_l2")
-_KERNEL_GEMM = dict(zip(MATCHING_KERNELS, (None, True, False)))
+_KERNEL_GEMM = {"auto": None, "gemm": True, "direct": False}  # kernel= -> the gemm flag of `_novelty`
+assert set(_KERNEL_GEMM) == set(MATCHING_KERNELS)
 
 
 def _use_gemm(cost: str, gemm: bool | None) -> bool:

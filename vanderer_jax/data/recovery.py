@@ -70,8 +70,9 @@ def match(xy, head, pts, tan):
     return idx, dist, offset, err
 
 
-def _open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per pose: whether it is on the open road with a lane matched, its offset, the lane's right normal."""
+def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose (n, 3): whether it is on the open road with a lane matched, its lane offset (m, +
+    = right) and the lane's right normal (n, 2)."""
     pts, tan, _ = lane_points(town)
     xy = np.asarray(poses[:, :2], np.float64)
     head = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], 1).astype(np.float64)
@@ -101,7 +102,7 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
     for tid, name in enumerate(town_names):
         sel = np.flatnonzero(np.asarray(town) == tid)
         if len(sel):
-            ok[sel], offset[sel], normal[sel] = _open_road_offsets(poses[sel], towns_mod.get_town(name))
+            ok[sel], offset[sel], normal[sel] = open_road_offsets(poses[sel], towns_mod.get_town(name))
     k = np.arange(horizon + 1)
     j = np.minimum(np.arange(n)[:, None] + k[None], n - 1)  # (N, H+1)
     same = (drive[j] == drive[:, None]) & (step[j] - step[:, None] == k[None])
