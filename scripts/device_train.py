@@ -98,6 +98,14 @@ def parse(argv=None):
     p.add_argument("--to", default=None, help="with --unpack: the weights folder to write")
     p.add_argument("--guard-grace-s", type=float, default=15.0)
     p.add_argument("--max-steps", type=int, default=None, help="cap every net's steps (smoke runs)")
+    p.add_argument("--steps", action="append", default=[], metavar="STAGE=N",
+                   help="train STAGE (vae, policy, policy_ft, nomad, nomad_ft, world_model) for N optimiser "
+                        "steps, its schedule spanning them, instead of for its time share (its share still "
+                        "caps it; *_ft: steps per town); repeatable")
+    p.add_argument("--recovery-length", type=float, default=0.0, metavar="M",
+                   help="policy and nomad: recovery labels (data/recovery.py) for noise-injected data: the "
+                        "future waypoints' lateral offsets decay to the lane centre as exp(-s / M) "
+                        "(0: the driven poses)")
     return p.parse_args(argv)
 
 
@@ -229,6 +237,17 @@ def main_train(args) -> int:
         if k not in WEIGHTS or not v:
             raise ValueError(f"--share {kv!r}: expected STAGE=W with STAGE in {sorted(WEIGHTS)}")
         WEIGHTS[k] = float(v)
+    fixed_steps = {}
+    for kv in args.steps:
+        k, _, v = kv.partition("=")
+        if k not in WEIGHTS or k == "collect" or not v.isdigit() or int(v) <= 0:
+            raise ValueError(f"--steps {kv!r}: expected STAGE=N (N > 0) with STAGE in {sorted(WEIGHTS)}")
+        fixed_steps[k] = int(v)
+
+    def steps_for(stage):
+        n = fixed_steps.get(stage)
+        return n if args.max_steps is None else min(n or args.max_steps, args.max_steps)
+
     run = Run(args)
     preset = get_preset(args.preset)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
@@ -311,7 +330,30 @@ def main_train(args) -> int:
         raise RuntimeError("no training frames")
     town_list = [n for n in train.town_names if np.any(train.town == train.town_names.index(n))]
 
+    futures_by_horizon: dict = {}
+
+    def recovery_labels(horizon) -> dict:
+        """train_policy_net's futures_train / futures_val (none without --recovery-length)."""
+        if not args.recovery_length:
+            return {}
+        if horizon not in futures_by_horizon:
+            from vanderer_jax.data import recovery
+
+            t, out, info = time.time(), {}, {"recovery_length_m": args.recovery_length, "horizon": horizon}
+            for split, d in (("train", train), ("val", val)):
+                out[f"futures_{split}"], rel = recovery.recovery_futures(
+                    d.poses, d.drive, d.step, d.town, d.town_names, horizon, args.recovery_length)
+                info[f"relabelled_{split}"] = round(float(rel.mean()), 4)
+            info["s"] = round(time.time() - t, 2)
+            futures_by_horizon[horizon] = out
+            run.manifest.setdefault("recovery_labels", []).append(info)
+            run.write_manifest()
+            log(f"recovery labels: {info}")
+        return futures_by_horizon[horizon]
+
     def common(kind, cfg, info, stored_val=None, extra=None):
+        if kind in ("policy", "nomad") and args.recovery_length:
+            extra = {"recovery_length_m": args.recovery_length, **(extra or {})}
         return {"net": kind, "config": config_dict(cfg), "preset": preset.name, "data_hash": dm["content_hash"],
                 "town_hash": run.manifest["town_hash"], "device": dev, "store_dtype": args.store_dtype,
                 "val_loss_stored": stored_val, **info, **(extra or {})}
@@ -329,7 +371,7 @@ def main_train(args) -> int:
         t = time.time()
         b = run.budget("vae", remaining("vae"))
         log(f"vae: budget {b:.0f}s")
-        res = tr.train_vae(train, val, preset.vae, tc=tc_for("vae"), budget_s=b, steps=args.max_steps, log_path=run.log_path,
+        res = tr.train_vae(train, val, preset.vae, tc=tc_for("vae"), budget_s=b, steps=steps_for("vae"), log_path=run.log_path,
                            progress=args.progress, log=log, seed=args.seed, encode_chunk=enc_chunk)
         vae_params, vcfg = res.params, res.config
         stored = tr.params_as_stored(vae_params, args.store_dtype)
@@ -386,9 +428,10 @@ def main_train(args) -> int:
         t = time.time()
         b = run.budget(kind, remaining(kind))
         log(f"{kind}: budget {b:.0f}s")
+        fut = recovery_labels(cfg.horizon)
         res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_for(kind),
-                                  budget_s=b, steps=args.max_steps, log_path=run.log_path, progress=args.progress, log=log,
-                                  seed=args.seed, cache=cache)
+                                  budget_s=b, steps=steps_for(kind), log_path=run.log_path, progress=args.progress,
+                                  log=log, seed=args.seed, cache=cache, **fut)
         base_stored = tr.params_as_stored(res.params, args.store_dtype)
         rec = run.write_pack(f"{kind}.msgpack", {"params": base_stored})
         run.manifest["nets"][kind] = {**common(kind, cfg, res.info, stored_val(res, base_stored)), **rec}
@@ -414,8 +457,8 @@ def main_train(args) -> int:
                                          town=town, tc=dataclasses.replace(
                                              tc_for(kind), lr=tc_for(kind).lr * tr.FINETUNE_LR_FRAC,
                                              warmup_frac=0.0),
-                                         budget_s=per, steps=args.max_steps, log_path=run.log_path, progress=args.progress,
-                                         log=log, seed=args.seed + 1, cache=cache)
+                                         budget_s=per, steps=steps_for(f"{kind}_ft"), log_path=run.log_path,
+                                         progress=args.progress, log=log, seed=args.seed + 1, cache=cache, **fut)
                 ft_state = tr._leaves_to_numpy(r2.params)
                 q = tr.quantize_delta(ft_state, tr.cast_floats(base_stored, "float32"))
                 packs[town] = q
@@ -444,7 +487,7 @@ def main_train(args) -> int:
         b = run.budget("world_model", remaining("world_model"))
         log(f"world_model: budget {b:.0f}s")
         res = tr.train_world_model(train, val, lat_train, lat_val, wcfg, latent_shape, tc=tc_for("world_model"),
-                                   budget_s=b, steps=args.max_steps, log_path=run.log_path, progress=args.progress, log=log,
+                                   budget_s=b, steps=steps_for("world_model"), log_path=run.log_path, progress=args.progress, log=log,
                                    seed=args.seed)
         stored = tr.params_as_stored(res.params, args.store_dtype)
         rec = run.write_pack("world_model.msgpack", {"params": stored})

@@ -96,6 +96,8 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
 
     if frames <= 0 or batch <= 0 or calls <= 0:
         raise ValueError(f"frames, batch and calls must be > 0, got {frames}, {batch}, {calls}")
+    if batch < len(towns):
+        raise ValueError(f"batch={batch} cars cannot cover {len(towns)} towns: every town needs a car per round")
     ecfg = ecfg or expert.ExpertConfig()
     if calls < ecfg.min_drive:
         raise ValueError(f"calls={calls} is shorter than the shortest kept drive ({ecfg.min_drive})")

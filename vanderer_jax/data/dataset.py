@@ -67,7 +67,8 @@ def arrays_hash(arrays: dict[str, np.ndarray]) -> str:
         h.update(k.encode())
         h.update(str(a.dtype).encode())
         h.update(str(a.shape).encode())
-        h.update(memoryview(a).cast("B"))
+        if a.size:  # an empty shard's arrays have no bytes (and memoryview refuses to cast them)
+            h.update(memoryview(a).cast("B"))
     return h.hexdigest()
 
 
