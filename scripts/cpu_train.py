@@ -55,6 +55,10 @@ def main(argv=None) -> int:
                    help="policy: recovery labels (data/recovery.py): the future waypoints' lateral offsets "
                         "decay to the lane centre as exp(-s / M) instead of drifting with the injected noise "
                         "(0: the driven poses); checkpoints and log get the suffix _recM")
+    p.add_argument("--freeze-context", action="store_true",
+                   help="policy, with --init-from: keep the init's context encoder and train the denoiser "
+                        "alone on encodings computed once (a step costs ~1 %% of a full one on the cpu "
+                        "preset); checkpoints and log get the suffix _frozen")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default: the net's; with --init-from, half of it)")
     p.add_argument("--export-checkpoint", default=None, metavar="DIR",
@@ -103,6 +107,8 @@ def main(argv=None) -> int:
     vae_params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == np.float16 else x, vae_params)
     if args.init_from and args.net != "policy":
         p.error("--init-from is for --net policy")
+    if args.freeze_context and not args.init_from:
+        p.error("--freeze-context needs --init-from (the policy whose context encoder is kept)")
     tc = _train_config(args)
     run_tag = _run_tag(args)
     log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
@@ -164,7 +170,8 @@ def _load_policy(preset, weights_dir):
 
 def _run_tag(args) -> str:
     """What tells this run's checkpoints and log from another's on the same data."""
-    return ("_warm" if args.init_from else "") + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
+    return (("_warm" if args.init_from else "") + ("_frozen" if args.freeze_context else "")
+            + (f"_rec{args.recovery_length:g}" if args.recovery_length else ""))
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -197,7 +204,12 @@ def export_checkpoint(args, preset, tc, run_tag, m, towns, vae_manifest, log) ->
         log(f"no checkpoint at {path}: train first")
         return 2
     params, _ = _load_policy(preset, args.weights)  # the structure to read the checkpoint into
-    st, man = tr.load_train_state(path, tr.init_state(params, tc))
+    if args.freeze_context:  # the checkpoint holds the denoiser; the encoder is the init's
+        init, _ = _load_policy(preset, os.path.join(args.data, "init_policy"))
+        st, man = tr.load_train_state(path, tr.init_state(params.unet, tc))
+        st = st._replace(ema=init._replace(unet=st.ema))
+    else:
+        st, man = tr.load_train_state(path, tr.init_state(params, tc))
     os.makedirs(out, exist_ok=True)
     for name in ("vae", "nomad", "world_model"):
         for ext in (".msgpack", ".json"):
@@ -235,12 +247,15 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         labels["recovery_length_m"] = args.recovery_length
         log(f"recovery labels (length {args.recovery_length:g} m): {labels}")
 
+    cache: dict = {}  # compiled chunks and, with --freeze-context, the encodings, across the stages
+
     def stage(name, steps, **kw):
         ckpt_path = os.path.join(args.data, f"ckpt_{name}{run_tag}")
         res = tr.train_policy_net("policy", train, val, lat_train, lat_val, preset.policy, vcfg.latent_shape,
                                   steps=steps, deadline=deadline, ckpt_path=ckpt_path, log_path=log_path,
-                                  progress=args.progress, log=log, seed=args.seed,
-                                  futures_train=futures.get("train"), futures_val=futures.get("val"), **kw)
+                                  progress=args.progress, log=log, seed=args.seed, cache=cache,
+                                  futures_train=futures.get("train"), futures_val=futures.get("val"),
+                                  freeze_context=args.freeze_context, **kw)
         done = res.info.get("steps", 0) >= steps
         log(f"{name}: step {res.info.get('steps')} of {steps}, loss {res.info.get('final_loss')}, "
             f"val {res.info.get('val_loss')}" + ("" if done else " (stopped by the budget; run again to resume)"))

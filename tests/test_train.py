@@ -163,6 +163,34 @@ def test_policy_trainer_few_steps(synth):
     assert not all(np.array_equal(a, b) for a, b in zip(leaves(r), leaves(other)))
 
 
+def test_frozen_context_trains_the_denoiser_alone(tmp_path):
+    from vanderer_jax import policy
+
+    cfg, ls = TINY.policy, TINY.vae.latent_shape
+    data = str(tmp_path / "data")
+    ds.write_synthetic(data, ["town01", "town02"], 4, 24, 32, all_towns=list(TOWN_NAMES))
+    train, val = ds.load_expert_data(data, split="train"), ds.load_expert_data(data, split="val")
+    rng = np.random.default_rng(0)
+    lat = rng.normal(size=(len(train),) + ls).astype(np.float32)
+    lat_val = rng.normal(size=(len(val),) + ls).astype(np.float32)
+    init = policy.init_policy(jax.random.PRNGKey(0), cfg, ls)
+    # the precomputed encodings are the encoder's own, window by window (chunks padded and cut)
+    idx = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
+    feat = tr.context_features("policy", cfg, init, lat, idx, chunk=7)
+    direct = policy.encode_context(init, cfg, lat[idx[:, None] + np.arange(-(cfg.context_frames - 1), 1)])
+    np.testing.assert_allclose(feat[idx], np.asarray(direct), rtol=1e-5, atol=1e-5)
+    r = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=10,
+                            progress=False, freeze_context=True)
+    same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # noqa: E731
+    assert same(r.params.context, init.context) and not same(r.params.unet, init.unet)
+    assert r.info["frozen_context"] and r.info["steps"] == 10 and np.isfinite(r.info["val_loss"])
+    # its evaluator reads the denoiser (the encodings are the frozen encoder's)
+    assert r.evaluate(r.params) == r.info["val_loss"]
+    with pytest.raises(ValueError, match="needs init"):
+        tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=5, progress=False,
+                            freeze_context=True)
+
+
 def test_world_model_trainer_few_steps(synth):
     fr, po, idx = synth
     lat = np.random.default_rng(0).normal(size=(fr.shape[0],) + TINY.vae.latent_shape).astype(np.float32)

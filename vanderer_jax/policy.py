@@ -259,7 +259,10 @@ def sample_actions_nomad(params: NoMaDParams, cfg: NoMaDConfig, frames, noise, k
 # training losses
 
 
-def _eps_loss(unet_params, cfg, cond, actions, key):
+def denoiser_loss(unet_params, cfg, cond, actions, key):
+    """The DDPM epsilon MSE of the denoiser alone, given encoded contexts cond (B, D) and
+    normalised actions (B, H, 2): what the policies train, and what a fine-tune with a frozen
+    context encoder trains on precomputed encodings."""
     b = actions.shape[0]
     if tuple(actions.shape) != (b, cfg.horizon, 2):
         raise ValueError(f"actions must have shape (B, {cfg.horizon}, 2) normalised, got {tuple(actions.shape)}")
@@ -279,11 +282,11 @@ def policy_loss(params: PolicyParams, cfg: PolicyConfig, latents_batch, actions_
     """DDPM epsilon-prediction MSE: latents (B, F, h, w, c), normalised actions (B, H, 2) -> (loss, aux)."""
     _check_latents(cfg, latents_batch, batched=True)
     c_t = encode_context(params, cfg, latents_batch)
-    return _eps_loss(params.unet, cfg, c_t, actions_batch, key)
+    return denoiser_loss(params.unet, cfg, c_t, actions_batch, key)
 
 
 def nomad_loss(params: NoMaDParams, cfg: NoMaDConfig, frames_batch, actions_batch, key):
     """NoMaD's DDPM epsilon MSE on frames (B, F, S, S, 3) uint8 and normalised actions (B, H, 2)."""
     _check_frames(cfg, frames_batch, batched=True)
     c_t = encode_context_nomad(params, cfg, frames_batch)
-    return _eps_loss(params.unet, cfg, c_t, actions_batch, key)
+    return denoiser_loss(params.unet, cfg, c_t, actions_batch, key)

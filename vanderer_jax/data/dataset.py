@@ -323,12 +323,26 @@ def sample_policy_batch(key, obs, poses, index, batch_size: int, pcfg, futures=N
     (B, H, 2) normalised)."""
     j = jax.random.randint(key, (batch_size,), 0, index.shape[0])
     i = index[j]
-    ctx = _gather_context(obs, i, pcfg.context_frames)
+    return _gather_context(obs, i, pcfg.context_frames), window_actions(poses, i, pcfg, futures)
+
+
+def window_actions(poses, i, pcfg, futures=None):
+    """Normalised actions (B, H, 2) of the windows at frames i (B,): the next `horizon` poses, or
+    each frame's own label window in `futures` (N, >= horizon + 1, 3)."""
     if futures is None:
         fut = poses[i[:, None] + jnp.arange(0, pcfg.horizon + 1)]
     else:
         fut = futures[i, : pcfg.horizon + 1]
-    return ctx, policy_actions(fut, pcfg)
+    return policy_actions(fut, pcfg)
+
+
+def sample_feature_batch(key, features, poses, index, batch_size: int, pcfg, futures=None):
+    """`sample_policy_batch` for a frozen context encoder: features (N, D) holds each window's
+    encoded context at its current frame (rows of frames that end no window are unused).
+    Returns (features (B, D), actions (B, H, 2) normalised)."""
+    j = jax.random.randint(key, (batch_size,), 0, index.shape[0])
+    i = index[j]
+    return features[i], window_actions(poses, i, pcfg, futures)
 
 
 def wm_action(pose0, pose1, yaw_mode: str = "chord"):

@@ -557,16 +557,23 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
                      cfg, latent_shape=None, *, init=None, town: str | None = None,
                      tc: TrainConfig | None = None, steps=None, budget_s=None, deadline=None,
                      ckpt_path=None, log_path=None, progress=True, log=print, seed: int = 0,
-                     cache: dict | None = None, resume: bool = True, futures_train=None, futures_val=None):
+                     cache: dict | None = None, resume: bool = True, futures_train=None, futures_val=None,
+                     freeze_context: bool = False):
     """Train `kind` = "policy" (our DP; obs = latents) or "nomad" (obs = uint8 frames) on the
     windows of `train` (of one `town` for a fine-tune, starting from `init`); `futures_*`
     (N, H+1, 3): per-frame label windows (`data.recovery.recovery_futures`) in place of the
-    driven poses. Returns a StageResult."""
+    driven poses. `freeze_context`: keep `init`'s context encoder and train the denoiser alone,
+    on encodings computed once (`_train_denoiser`). Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
     tc = tc or DEFAULTS[kind]
     if init is not None and tc is DEFAULTS[kind]:
         tc = dataclasses.replace(tc, lr=tc.lr * FINETUNE_LR_FRAC)
+    if freeze_context:
+        return _train_denoiser(kind, train, val, obs_train, obs_val, cfg, init=init, town=town, tc=tc,
+                               steps=steps, budget_s=budget_s, deadline=deadline, ckpt_path=ckpt_path,
+                               log_path=log_path, progress=progress, log=log, cache=cache, resume=resume,
+                               futures_train=futures_train, futures_val=futures_val)
     key = jax.random.PRNGKey(seed)
     if kind == "policy":
         params, lf, sf = policy_task(cfg, latent_shape, key, tc, init=init)
@@ -591,6 +598,93 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     info = {**r.summary(), "windows": int(idx.size), "town": town, "finetune": init is not None,
             "epochs": _epochs(r.steps_this_run, tc.batch_size, idx.size), "train_config": dataclasses.asdict(tc)}
     return StageResult(r.params, cfg, info, r.evaluate)
+
+
+def context_features(kind: str, cfg, params, obs, index, chunk: int = 256) -> np.ndarray:
+    """(N, D) float32: the encoded context of every window at frames `index` (other rows zero),
+    by `params`' context encoder, `chunk` windows per jitted call."""
+    from vanderer_jax import policy
+
+    encode = policy.encode_context if kind == "policy" else policy.encode_context_nomad
+    run = jax.jit(lambda p, o, i: encode(p, cfg, ds._gather_context(o, i, cfg.context_frames)))
+    index = np.asarray(index, np.int32)
+    obs = _dev(obs)
+    out = np.zeros((len(obs), policy._cond_dim(cfg)), np.float32)
+    for a in range(0, index.size, chunk):
+        i = index[a:a + chunk]
+        pad = np.resize(i, chunk)  # one compiled shape; the repeats are dropped below
+        out[i] = np.asarray(run(params, obs, _dev(pad)))[: i.size]
+    return out
+
+
+def _fingerprint(tree) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc, steps, budget_s, deadline,
+                    ckpt_path, log_path, progress, log, cache, resume, futures_train, futures_val):
+    """`train_policy_net` with `init`'s context encoder frozen: every window's context is encoded
+    once (`context_features`; kept in `cache` across the per-town fine-tunes, keyed by the encoder's
+    weights), and only the denoiser trains, on (encoding, label) pairs. An optimiser step then costs
+    the denoiser's share of a full step (the cpu preset's context transformer is 99 % of it)."""
+    from vanderer_jax import policy
+
+    if init is None:
+        raise ValueError("freeze_context needs init: the policy whose context encoder is kept")
+    cache = {} if cache is None else cache
+    enc = init.context if kind == "policy" else init.vision
+
+    def features(name, data, obs):
+        idx_all = ds.window_index(data.drive, data.step, cfg.context_frames, cfg.horizon)
+        key = ("features", name, kind, cfg, _fingerprint(enc), len(data))
+        if key not in cache:
+            t = time.time()
+            cache[key] = context_features(kind, cfg, init, obs, idx_all)
+            log(f"[{kind}] {name}: {idx_all.size} window contexts encoded by the frozen encoder in "
+                f"{time.time() - t:.1f}s")
+        return cache[key], idx_all
+
+    def head_data(feat, poses, idx, fixed_len, futures):
+        idx = np.resize(np.asarray(idx, np.int32), fixed_len)
+        out = {"features": _dev(feat), "poses": _dev(np.asarray(poses, np.float32)), "index": _dev(idx)}
+        if futures is not None:
+            out["futures"] = _dev(np.asarray(futures, np.float32))
+        return out
+
+    feat, idx_all = features("train", train, obs_train)
+    idx = _town_windows(train, idx_all, town)
+    data = head_data(feat, train.poses, idx, idx_all.size, futures_train)
+    vdata = None
+    if val is not None and len(val):
+        vfeat, vidx_all = features("val", val, obs_val)
+        try:
+            vidx = _town_windows(val, vidx_all, town) if vidx_all.size else vidx_all
+        except ValueError:
+            vidx = np.zeros((0,), np.int32)
+        if vidx.size:
+            vdata = head_data(vfeat, val.poses, vidx, vidx_all.size, futures_val)
+
+    def loss_fn(unet, batch, k):
+        return policy.denoiser_loss(unet, cfg, batch[0], batch[1], k)
+
+    def sample_fn(d, k):
+        return ds.sample_feature_batch(k, d["features"], d["poses"], d["index"], tc.batch_size, cfg,
+                                       futures=d.get("futures"))
+
+    name = f"{kind}_denoiser" if town is None else f"{kind}_denoiser_{town}"
+    r = fit(name, init.unet, loss_fn, sample_fn, data, tc, steps=steps, budget_s=budget_s, deadline=deadline,
+            val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,
+            cache=cache, cache_key=("denoiser", kind, cfg), resume=resume)
+    info = {**r.summary(), "windows": int(idx.size), "town": town, "finetune": True, "frozen_context": True,
+            "epochs": _epochs(r.steps_this_run, tc.batch_size, idx.size), "train_config": dataclasses.asdict(tc)}
+    # the encodings are the frozen encoder's, so a policy is evaluated by its denoiser
+    evaluate = None if r.evaluate is None else (lambda p: r.evaluate(p.unet))
+    return StageResult(init._replace(unet=r.params), cfg, info, evaluate)
 
 
 def train_world_model(train: ds.ExpertData, val: ds.ExpertData | None, lat_train, lat_val, wcfg,
