@@ -14,6 +14,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import eval_policy  # noqa: E402
 import eval_world_model  # noqa: E402
+import label_drift  # noqa: E402
 from vanderer_jax.config import COSTS  # noqa: E402
 
 
@@ -64,6 +65,26 @@ def test_nomad_min_over_samples_error(data_dir):
     e = eval_policy.final_errors(wp, target)
     np.testing.assert_allclose(e["min"], np.linalg.norm(wp[:, :, -1] - target[:, None, -1], axis=-1).min(1))
     assert np.all(e["min"] <= e["mean"] + 1e-6)
+
+
+def test_label_drift_places_plans_in_the_world():
+    # a drive's own next poses, put in the robot frame of its current pose, come back where they were
+    t = np.linspace(0, 3, 9)
+    path = np.stack([10 + 20 * np.sin(t), -5 + 15 * (1 - np.cos(t))], 1)  # a curve, heading varies
+    yaw = np.arctan2(np.gradient(path[:, 1]), np.gradient(path[:, 0]))
+    poses = np.concatenate([path, yaw[:, None]], 1)[None]
+    c, s = np.cos(poses[0, 0, 2]), np.sin(poses[0, 0, 2])
+    d = poses[0, 1:, :2] - poses[0, 0, :2]
+    robot = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)[None]
+    world = label_drift.plan_world_poses(poses[:, 0], robot)
+    np.testing.assert_allclose(world[..., :2], poses[..., :2], atol=1e-9)
+    assert world[0, 0, 2] == poses[0, 0, 2]
+    step = np.diff(poses[0, :, :2], axis=0)
+    np.testing.assert_allclose(world[0, 1:, 2], np.arctan2(step[:, 1], step[:, 0]), atol=1e-9)
+    # a plan 1 m to the left (y) of a car heading north lies 1 m west of it
+    north = np.array([[0.0, 0.0, np.pi / 2]])
+    w = label_drift.plan_world_poses(north, np.array([[[0.0, 1.0]]]))
+    np.testing.assert_allclose(w[0, 1, :2], [-1.0, 0.0], atol=1e-12)
 
 
 def test_collision_rates_pool_runs():
