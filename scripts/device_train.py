@@ -241,7 +241,8 @@ def main_train(args) -> int:
     for kv in args.steps:
         k, _, v = kv.partition("=")
         if k not in WEIGHTS or k == "collect" or not v.isdigit() or int(v) <= 0:
-            raise ValueError(f"--steps {kv!r}: expected STAGE=N (N > 0) with STAGE in {sorted(WEIGHTS)}")
+            raise ValueError(f"--steps {kv!r}: expected STAGE=N (N > 0) with STAGE in "
+                             f"{sorted(k_ for k_ in WEIGHTS if k_ != 'collect')}")
         fixed_steps[k] = int(v)
 
     def steps_for(stage):

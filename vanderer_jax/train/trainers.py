@@ -609,12 +609,15 @@ def context_features(kind: str, cfg, params, obs, index, chunk: int = 256) -> np
     run = jax.jit(lambda p, o, i: encode(p, cfg, ds._gather_context(o, i, cfg.context_frames)))
     index = np.asarray(index, np.int32)
     obs = _dev(obs)
-    out = np.zeros((len(obs), policy._cond_dim(cfg)), np.float32)
+    out = None
     for a in range(0, index.size, chunk):
         i = index[a:a + chunk]
         pad = np.resize(i, chunk)  # one compiled shape; the repeats are dropped below
-        out[i] = np.asarray(run(params, obs, _dev(pad)))[: i.size]
-    return out
+        enc = np.asarray(run(params, obs, _dev(pad)))[: i.size]
+        if out is None:
+            out = np.zeros((len(obs), enc.shape[-1]), np.float32)
+        out[i] = enc
+    return out if out is not None else np.zeros((len(obs), 0), np.float32)
 
 
 def _fingerprint(tree) -> str:
@@ -649,16 +652,10 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
                 f"{time.time() - t:.1f}s")
         return cache[key], idx_all
 
-    def head_data(feat, poses, idx, fixed_len, futures):
-        idx = np.resize(np.asarray(idx, np.int32), fixed_len)
-        out = {"features": _dev(feat), "poses": _dev(np.asarray(poses, np.float32)), "index": _dev(idx)}
-        if futures is not None:
-            out["futures"] = _dev(np.asarray(futures, np.float32))
-        return out
-
+    # the windows' "obs" are their encodings
     feat, idx_all = features("train", train, obs_train)
     idx = _town_windows(train, idx_all, town)
-    data = head_data(feat, train.poses, idx, idx_all.size, futures_train)
+    data = window_data(feat, train.poses, idx, fixed_len=idx_all.size, futures=futures_train)
     vdata = None
     if val is not None and len(val):
         vfeat, vidx_all = features("val", val, obs_val)
@@ -667,13 +664,13 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
         except ValueError:
             vidx = np.zeros((0,), np.int32)
         if vidx.size:
-            vdata = head_data(vfeat, val.poses, vidx, vidx_all.size, futures_val)
+            vdata = window_data(vfeat, val.poses, vidx, fixed_len=vidx_all.size, futures=futures_val)
 
     def loss_fn(unet, batch, k):
         return policy.denoiser_loss(unet, cfg, batch[0], batch[1], k)
 
     def sample_fn(d, k):
-        return ds.sample_feature_batch(k, d["features"], d["poses"], d["index"], tc.batch_size, cfg,
+        return ds.sample_feature_batch(k, d["obs"], d["poses"], d["index"], tc.batch_size, cfg,
                                        futures=d.get("futures"))
 
     name = f"{kind}_denoiser" if town is None else f"{kind}_denoiser_{town}"
