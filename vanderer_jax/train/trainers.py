@@ -553,6 +553,25 @@ def _town_windows(data: ds.ExpertData, index: np.ndarray, town: str | None) -> n
     return sel
 
 
+def _window_splits(train, val, obs_train, obs_val, cfg, town, futures_train, futures_val):
+    """(train window data, val window data or None, train windows) of `town` (None: all towns);
+    each split's index is resized to that split's full window count, so the per-town fine-tunes
+    reuse one compiled chunk and evaluator."""
+    idx_all = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
+    idx = _town_windows(train, idx_all, town)
+    data = window_data(obs_train, train.poses, idx, fixed_len=idx_all.size, futures=futures_train)
+    vdata = None
+    if val is not None and len(val):
+        vidx_all = ds.window_index(val.drive, val.step, cfg.context_frames, cfg.horizon)
+        try:
+            vidx = _town_windows(val, vidx_all, town) if vidx_all.size else vidx_all
+        except ValueError:
+            vidx = np.zeros((0,), np.int32)
+        if vidx.size:
+            vdata = window_data(obs_val, val.poses, vidx, fixed_len=vidx_all.size, futures=futures_val)
+    return data, vdata, idx
+
+
 def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None, obs_train, obs_val,
                      cfg, latent_shape=None, *, init=None, town: str | None = None,
                      tc: TrainConfig | None = None, steps=None, budget_s=None, deadline=None,
@@ -579,18 +598,7 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         params, lf, sf = policy_task(cfg, latent_shape, key, tc, init=init)
     else:
         params, lf, sf = nomad_task(cfg, key, tc, init=init)
-    idx_all = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
-    idx = _town_windows(train, idx_all, town)
-    data = window_data(obs_train, train.poses, idx, fixed_len=idx_all.size, futures=futures_train)
-    vdata = None
-    if val is not None and len(val):
-        vidx_all = ds.window_index(val.drive, val.step, cfg.context_frames, cfg.horizon)
-        try:
-            vidx = _town_windows(val, vidx_all, town) if vidx_all.size else vidx_all
-        except ValueError:
-            vidx = np.zeros((0,), np.int32)
-        if vidx.size:
-            vdata = window_data(obs_val, val.poses, vidx, fixed_len=vidx_all.size, futures=futures_val)
+    data, vdata, idx = _window_splits(train, val, obs_train, obs_val, cfg, town, futures_train, futures_val)
     name = kind if town is None else f"{kind}_{town}"
     r = fit(name, params, lf, sf, data, tc, steps=steps, budget_s=budget_s, deadline=deadline,
             val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,
@@ -650,21 +658,12 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
             cache[key] = context_features(kind, cfg, init, obs, idx_all)
             log(f"[{kind}] {name}: {idx_all.size} window contexts encoded by the frozen encoder in "
                 f"{time.time() - t:.1f}s")
-        return cache[key], idx_all
+        return cache[key]
 
     # the windows' "obs" are their encodings
-    feat, idx_all = features("train", train, obs_train)
-    idx = _town_windows(train, idx_all, town)
-    data = window_data(feat, train.poses, idx, fixed_len=idx_all.size, futures=futures_train)
-    vdata = None
-    if val is not None and len(val):
-        vfeat, vidx_all = features("val", val, obs_val)
-        try:
-            vidx = _town_windows(val, vidx_all, town) if vidx_all.size else vidx_all
-        except ValueError:
-            vidx = np.zeros((0,), np.int32)
-        if vidx.size:
-            vdata = window_data(vfeat, val.poses, vidx, fixed_len=vidx_all.size, futures=futures_val)
+    feat_val = features("val", val, obs_val) if val is not None and len(val) else None
+    data, vdata, idx = _window_splits(train, val, features("train", train, obs_train), feat_val, cfg, town,
+                                      futures_train, futures_val)
 
     def loss_fn(unet, batch, k):
         return policy.denoiser_loss(unet, cfg, batch[0], batch[1], k)
