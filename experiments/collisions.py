@@ -4,7 +4,8 @@ Drives `--method` (default `random` = NoMaD*, the policy alone) from the same st
 keys as a sweep's seeds (`sweep.seed_keys`), `--calls` policy calls in every town, and keeps the
 environment's own record of every simulation step: the exact pose and whether a collision began
 there (`State.info["substep_pose"]`, `["substep_onset"]`; the env's latch, so a car grinding along
-a curb is one onset). Each onset is classified by
+a curb is one onset) and whether it ended in collision (`["substep_contact"]`). Each onset is
+classified by
 
 - **what** was hit: the collision box nearest to overlapping the car's footprint at that pose
   (`env.env._rect_gaps`), by kind: a road-side curb, a junction corner curb (a curb piece within
@@ -14,7 +15,13 @@ a curb is one onset). Each onset is classified by
   or straight;
 - **whose fault**: the plan's (the car's footprint placed along the executed part of the plan,
   every 0.5 m with the plan's heading, overlaps the box that was hit) or the tracking's (the plan
-  is clear of it and the car is not: controller, dynamics, the corner cut between waypoints).
+  is clear of it and the car is not: controller, dynamics, the corner cut between waypoints);
+- **how long it lasted**: the simulation steps in collision from the onset to the next onset (or
+  the run's end), in policy calls, and the car's slip over them (its body's yaw against the
+  direction it moves: a car pressed into a curb that slides along it points into the curb).
+
+PF counts each contact once, however long it lasts, so the report puts the contact share (the
+share of all simulation steps that ended in collision, the env's `contact_percent`) beside it.
 
     python experiments/collisions.py --method random --seeds 0,1,2 --calls 300
 """
@@ -37,6 +44,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import _junctions as J  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+DURATION_BINS = ((0, 1, "< 1 call"), (1, 5, "1-5 calls"), (5, 20, "5-20 calls"), (20, math.inf, ">= 20 calls"))
 TURN_DEG = 20.0
 JUNCTION_MARGIN_M = 6.0
 CORNER_MARGIN_M = 4.0
@@ -86,7 +94,7 @@ def plan_poses(start_pose, plan_robot, n_exec: int) -> np.ndarray:
 
 def drive_fn(cfg, env, num_calls: int):
     """jit(vmap) over seeds: per call the start pose and the executed plan, and per simulation
-    step the pose and the collision onset flag."""
+    step the pose, the collision onset flag and the in-collision flag."""
     import jax
 
     from vanderer_jax import guidance
@@ -99,7 +107,8 @@ def drive_fn(cfg, env, num_calls: int):
             state, memory = carry
             wp, memory, _ = guidance.guided_step(params, cfg, state.obs["rgb"], memory, k)
             new = env.step(state, wp)
-            return (new, memory), (state.info["pose"], wp, new.info["substep_pose"], new.info["substep_onset"])
+            return (new, memory), (state.info["pose"], wp, new.info["substep_pose"], new.info["substep_onset"],
+                                   new.info["substep_contact"])
 
         (state, _), rec = jax.lax.scan(call, (state, memory), jax.random.split(key, num_calls))
         return state.metrics, rec
@@ -107,7 +116,26 @@ def drive_fn(cfg, env, num_calls: int):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
 
 
-def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec):
+def slip_deg(poses: np.ndarray) -> np.ndarray:
+    """(n,) degrees between the body's yaw and the direction of motion into each pose (n, 3) from
+    the one before (+ = the body points right of where it moves; 0 where it moves < 5 cm)."""
+    p = np.asarray(poses, np.float64)
+    v = np.diff(p[:, :2], axis=0, prepend=p[:1, :2])
+    move = np.arctan2(v[:, 1], v[:, 0])
+    a = (move - p[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    return np.degrees(np.where(np.hypot(v[:, 0], v[:, 1]) > 0.05, a, 0.0))
+
+
+def contact_spans(sub_onsets: np.ndarray, sub_contact: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Per onset (in order), its flat step index and the flat indices of the steps in collision from
+    it to the next onset or the run's end (the steps the env's latch holds that contact for)."""
+    on = np.flatnonzero(np.asarray(sub_onsets).reshape(-1))
+    hit = np.asarray(sub_contact).reshape(-1)
+    ends = np.append(on[1:], hit.size)
+    return [(int(a), a + np.flatnonzero(hit[a:b])) for a, b in zip(on, ends)]
+
+
+def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec, sub_contact=None):
     """One row per onset of one run: (calls, 3), (calls, H, 2), (calls, S, 3), (calls, S) in."""
     from vanderer_jax.env import towns as T
 
@@ -118,7 +146,11 @@ def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half,
     names = {T.KIND_BUILDING: "building", T.KIND_TRUNK: "tree trunk", T.KIND_KIOSK: "kiosk",
              T.KIND_STATUE: "statue", T.KIND_BILLBOARD: "billboard", T.KIND_TOWER: "tower"}
     rows = []
-    for c, s in zip(*np.nonzero(sub_onsets)):
+    n_sub = sub_onsets.shape[1]
+    flat_poses = np.asarray(sub_poses, np.float64).reshape(-1, 3)
+    slip = slip_deg(flat_poses)
+    spans = contact_spans(sub_onsets, sub_contact if sub_contact is not None else sub_onsets)
+    for (c, s), (_, held) in zip(zip(*np.nonzero(sub_onsets)), spans):
         pose = np.asarray(sub_poses[c, s], np.float32)
         b = int(np.argmin(np.asarray(gaps_fn(pose[None], car_half, boxes))[0]))
         k = int(kind[b])
@@ -137,6 +169,8 @@ def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half,
         g = np.asarray(gaps_fn(pp, car_half, boxes[b:b + 1]))[:, 0]
         rows.append({"call": int(c), "substep": int(s), "what": what, "where": where, "motion": motion,
                      "turn_deg": round(turn, 1), "fault": "plan" if (g < 0).any() else "tracking",
+                     "contact_steps": int(len(held)), "contact_calls": round(len(held) / n_sub, 2),
+                     "slip_deg_median": round(float(np.median(slip[held])), 1) if len(held) else 0.0,
                      "xy": np.round(pose[:2].astype(np.float64), 2).tolist()})
     return rows
 
@@ -160,15 +194,31 @@ def markdown(rows, per_run, args, info) -> str:
     table("where", "where")
     table("the call's motion", "motion")
     table("whose fault (plan: the plan itself overlaps the box; tracking: the plan is clear of it)", "fault")
+    contact = sum(r["contact_steps"] for r in per_run)
+    steps = sum(r["sim_steps"] for r in per_run)
+    n_sub = max(steps // max(calls, 1), 1)  # simulation steps per call
+    lines.extend([f"**How long the contacts last.** {contact} of {steps} simulation steps ended in collision "
+                  f"(contact share {100 * contact / max(steps, 1):.1f} %; PF counts each contact once). "
+                  "Per onset, the steps in collision until the next onset, in policy calls; the slip is the "
+                  "median angle between the body's yaw and its motion over them (+ = pointing right of it).", "",
+                  "| contact length | onsets | share of all steps in collision | slip median (deg) |",
+                  "|---|---|---|---|"])
+    for lo, hi, name in DURATION_BINS:
+        rs = [r for r in rows if lo <= r["contact_steps"] / n_sub < hi]
+        held = sum(r["contact_steps"] for r in rs)
+        slip = np.median([r["slip_deg_median"] for r in rs]) if rs else float("nan")
+        lines.append(f"| {name} | {len(rs)} | {held / max(contact, 1):.2f} | {slip:+.1f} |")
+    lines.append("")
     combo = Counter((r["what"], r["where"], r["motion"], r["fault"]) for r in rows)
     lines.extend(["| what | where | motion | fault | onsets |", "|---|---|---|---|---|"])
     for (w, wh, m, f), v in combo.most_common(12):
         lines.append(f"| {w} | {wh} | {m} | {f} | {v} |")
-    lines.extend(["", "| town | runs | PF % per run | onsets |", "|---|---|---|---|"])
+    lines.extend(["", "| town | runs | PF % per run | contact share % per run | onsets |", "|---|---|---|---|---|"])
     for t in sorted({r["town"] for r in per_run}):
         rs = [r for r in per_run if r["town"] == t]
         pfs = ", ".join(f"{r['pf_percent']:.2f}" for r in rs)
-        lines.append(f"| {t} | {len(rs)} | {pfs} | {sum(r['onsets'] for r in rs)} |")
+        cps = ", ".join(f"{r['contact_percent']:.1f}" for r in rs)
+        lines.append(f"| {t} | {len(rs)} | {pfs} | {cps} | {sum(r['onsets'] for r in rs)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -216,12 +266,16 @@ def main(argv=None):
         town = towns.get_town(town_name)
         for i, seed in enumerate(seeds):
             r = classify(town, rec[0][i], rec[1][i], rec[2][i], rec[3][i], gaps_fn, env._car_half,
-                         cfg.env.exec_waypoints)
+                         cfg.env.exec_waypoints, rec[4][i])
             for x in r:
                 x.update(town=town_name, seed=seed)
             rows += r
             per_run.append({"town": town_name, "seed": seed, "calls": args.calls, "onsets": len(r),
-                            "collisions": int(metrics["collisions"][i]), "pf_percent": float(metrics["pf_percent"][i])})
+                            "collisions": int(metrics["collisions"][i]), "pf_percent": float(metrics["pf_percent"][i]),
+                            "contact_steps": int(np.sum(rec[4][i])), "sim_steps": int(np.size(rec[4][i])),
+                            "contact_percent": float(metrics["contact_percent"][i])})
+            # the env's contact share is the per-step flags' mean
+            assert abs(100 * np.mean(rec[4][i]) - float(metrics["contact_percent"][i])) < 1e-3
             # the env's own count: every onset it recorded is classified here
             assert len(r) == int(metrics["collisions"][i]), (len(r), metrics["collisions"][i])
     info = {"seconds": time.time() - t0}

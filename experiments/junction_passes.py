@@ -9,6 +9,11 @@ U-turn (|angle| > 145), else straight. Passes at the very start or end of a run 
 side) are skipped. 'offered' is the share of each class among the roads the junction offers from
 the way in (the direction to each neighbouring node), averaged over passes: a uniform choice.
 
+Where the runs record the steps each call spent in collision (`trace.contact_steps`), the passes
+are also split by whether the car was in contact with anything (a curb) during a call between
+10 m before the junction and its way out of it: a car that slides along the right-hand curb is
+led round the corner by it.
+
     python experiments/junction_passes.py --runs experiments/results/runs_cpu_300_ddim --methods random,vanderer
 """
 
@@ -49,8 +54,9 @@ def arclength(xy):
     return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
 
 
-def passes(xy: np.ndarray, town) -> list[dict]:
-    """Junction passes of one trajectory (S, 2)."""
+def passes(xy: np.ndarray, town, contact: np.ndarray | None = None) -> list[dict]:
+    """Junction passes of one trajectory (S, 2); `contact` (S,) bool: the car was in collision
+    during the call that drove to that point (each pass then says whether it touched)."""
     nodes = np.asarray(town.nodes, np.float64)
     radius = np.asarray(town.node_radius, np.float64)
     deg = np.bincount(np.asarray(town.edges).ravel(), minlength=len(nodes))
@@ -86,8 +92,11 @@ def passes(xy: np.ndarray, town) -> list[dict]:
             roads = [nodes[k] - nodes[j] for k in nbrs[j]]
             offered = [classify(signed_angle(way_in, r / np.linalg.norm(r))) for r in roads]
             offered = [c for c in offered if c != "U-turn"]
-            out.append({"node": int(j), "substep": int(a), "class": classify(signed_angle(way_in, way_out)),
-                        "offered": offered})
+            row = {"node": int(j), "substep": int(a), "class": classify(signed_angle(way_in, way_out)),
+                   "offered": offered}
+            if contact is not None:
+                row["in_contact"] = bool(np.any(contact[i0:b + 1]))
+            out.append(row)
     return sorted(out, key=lambda r: r["substep"])
 
 
@@ -107,7 +116,7 @@ def main(argv=None):
              "class among the roads the junctions offer from the way in (a uniform choice).", "",
              "| method | town | runs | passes | left | straight | right | U-turn | offered left / straight / right |",
              "|---|---|---|---|---|---|---|---|---|"]
-    found = False
+    found, split_rows = False, []
     for method in [m for m in args.methods.split(",") if m]:
         files = sorted(glob.glob(os.path.join(args.runs, f"{method}_town0*_s*.json")))
         by_town: dict[str, list] = {}
@@ -119,7 +128,11 @@ def main(argv=None):
                 continue
             xy = np.asarray(res["trace"]["positions"], np.float64)
             xy = np.concatenate([np.asarray(res["trace"]["start_pose"][:2])[None], xy])
-            by_town.setdefault(res["town"], []).extend(passes(xy, towns.get_town(res["town"])))
+            contact = None
+            if "contact_steps" in res["trace"]:  # per call -> per position (the start: no contact)
+                per_call = np.asarray(res["trace"]["contact_steps"]) > 0
+                contact = np.concatenate([[False], np.repeat(per_call, (len(xy) - 1) // len(per_call))])
+            by_town.setdefault(res["town"], []).extend(passes(xy, towns.get_town(res["town"]), contact))
             nruns[res["town"]] = nruns.get(res["town"], 0) + 1
         for town in sorted(by_town) + (["pooled"] if by_town else []):
             ps = sum(by_town.values(), []) if town == "pooled" else by_town[town]
@@ -133,8 +146,22 @@ def main(argv=None):
             lines.append(f"| {method} | {town} | {n} | {len(ps)} | {share['left']:.2f} | {share['straight']:.2f} "
                          f"| {share['right']:.2f} | {share['U-turn']:.2f} | {off['left']:.2f} / {off['straight']:.2f} "
                          f"/ {off['right']:.2f} |")
+        split = [q for q in sum(by_town.values(), []) if "in_contact" in q]
+        if split:
+            split_rows.append((method, split))
     if not found:
         raise SystemExit(f"no junction passes in {args.runs} for {args.methods}")
+    if split_rows:
+        lines += ["", "Pooled over towns, by whether the car touched anything (a curb) from 10 m before the "
+                  "junction to its way out:", "",
+                  "| method | in contact | passes | left | straight | right | U-turn |", "|---|---|---|---|---|---|---|"]
+        for method, ps in split_rows:
+            for flag in (True, False):
+                qs = [q for q in ps if q["in_contact"] == flag]
+                if qs:
+                    sh = {c: np.mean([q["class"] == c for q in qs]) for c in CLASSES}
+                    lines.append(f"| {method} | {'yes' if flag else 'no'} | {len(qs)} | {sh['left']:.2f} "
+                                 f"| {sh['straight']:.2f} | {sh['right']:.2f} | {sh['U-turn']:.2f} |")
     out = args.out or os.path.join(os.path.dirname(os.path.normpath(args.runs)),
                                    f"junction_passes_{os.path.basename(os.path.normpath(args.runs))}.md")
     with open(out, "w") as fh:

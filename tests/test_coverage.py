@@ -113,12 +113,17 @@ def test_outside_grid_is_not_marked_and_padding_unreachable():
 
 def test_pf_and_collisions():
     s = _empty()
-    for onsets in [0, 2, 0, 1]:
-        s = cov.record_call(s, jnp.int32(onsets))
+    assert float(cov.contact_percent(s)) == 0.0
+    # one contact that begins in call 2 and lasts into call 3 counts once in PF, 25 steps in contact
+    for onsets, contact in [(0, 0), (2, 15), (0, 10), (1, 0)]:
+        s = cov.record_call(s, jnp.int32(onsets), jnp.int32(contact), 20)
     assert int(s.collisions) == 3 and int(s.policy_calls) == 4
+    assert int(s.contact_steps) == 25 and int(s.sim_steps) == 80
     assert float(cov.pf_percent(s)) == pytest.approx(50.0)
+    assert float(cov.contact_percent(s)) == pytest.approx(100.0 * 25 / 80)
     m = cov.metrics(s)
-    assert set(m) == {"area_m2", "path_length_m", "apl_m", "collisions", "policy_calls", "pf_percent"}
+    assert set(m) == {"area_m2", "path_length_m", "apl_m", "collisions", "policy_calls", "pf_percent",
+                      "contact_percent"}
 
 
 def test_grid_for_extent_and_validation():

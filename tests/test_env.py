@@ -77,7 +77,8 @@ def test_reset_step_shapes_and_dtypes(env, fns):
     for st in (s, s2):
         assert st.reward.shape == () and st.done.shape == () and float(st.done) == 0.0
         assert set(st.metrics) == {"area_m2", "path_length_m", "apl_m", "collisions", "policy_calls",
-                                   "pf_percent"}
+                                   "pf_percent", "contact_percent"}
+        assert st.info["substep_contact"].shape == (CFG.substeps,)
         assert all(v.dtype == jnp.float32 and v.shape == () for v in st.metrics.values())
         assert st.info["pose"].shape == (3,)
         assert st.info["substep_xy"].shape == (CFG.substeps, 2)
@@ -136,16 +137,24 @@ def test_collision_with_building(env, fns):
     tab = env._table(0)
     gap_fn = jax.jit(lambda p: jnp.min(jnp.where(tab.box_valid, E._rect_gaps(p, env._car_half, tab.boxes),
                                                  jnp.inf)))
+    contact = []
     for _ in range(5):
         s = fns["step"](s, STRAIGHT)
         onsets.append(int(s.info["collision_onsets"]))
         hits.append(bool(s.info["in_collision"]))
         gaps.append(float(gap_fn(s.info["pose"])))
         assert bool(env.in_collision(s)) == hits[-1]
+        # the per-step contact flags are the footprint test at each step's pose
+        want = [float(gap_fn(p)) < 0 for p in np.asarray(s.info["substep_pose"])]
+        assert np.asarray(s.info["substep_contact"]).tolist() == want
+        contact.append(sum(want))
     # it drives into the wall once and then keeps pushing: one onset, in collision to the end
     assert sum(onsets) == 1 and hits[-1]
     assert int(s.metrics["collisions"]) == 1
     assert float(s.metrics["pf_percent"]) == pytest.approx(100.0 / 5)
+    # PF counts the contact once; the contact share counts every step of it
+    assert contact[-1] == CFG.substeps and sum(contact) > 2 * CFG.substeps
+    assert float(s.metrics["contact_percent"]) == pytest.approx(100.0 * sum(contact) / (5 * CFG.substeps))
     # MJX contacts stop the car at the facade: penetration of a few centimetres at most
     assert min(gaps) > -0.1
     d_face = box[4] + E.mjcf.CAR_HALF[0]  # centre-to-face distance when touching

@@ -259,3 +259,17 @@ def test_shipped_run_archives_hold_whole_runs():
                 run = json.loads(tar.extractfile(m).read())
                 assert {"method", "town", "seed", "metrics", "config"} <= set(run)
                 assert run["metrics"]["area_m2"] >= 0
+
+
+def test_contact_spans_and_slip():
+    import collisions as C
+
+    # 2 calls x 4 steps: a contact begins at step 1, leaves at 3, a second begins at 5 and holds
+    onsets = np.array([[0, 1, 0, 0], [0, 1, 0, 0]], bool)
+    contact = np.array([[0, 1, 1, 0], [0, 1, 1, 1]], bool)
+    spans = C.contact_spans(onsets, contact)
+    assert [a for a, _ in spans] == [1, 5]
+    assert [h.tolist() for _, h in spans] == [[1, 2], [5, 6, 7]]
+    # a body yawed 30 degrees right of its motion along +x slips +30; standing still counts 0
+    poses = np.array([[0, 0, -np.pi / 6], [1, 0, -np.pi / 6], [1, 0, -np.pi / 6]])
+    np.testing.assert_allclose(C.slip_deg(poses), [0.0, 30.0, 0.0], atol=1e-9)

@@ -88,10 +88,11 @@ class PointEnv:
         pose = jnp.concatenate([jax.random.uniform(rng, (2,), minval=0.0, maxval=10.0), jnp.zeros(1)])
         n = self.cfg.substeps
         info = {"pose": pose, "substep_xy": jnp.broadcast_to(pose[:2], (n, 2)), "in_collision": jnp.array(False),
-                "bad_action": jnp.array(False), "calls": jnp.zeros((), jnp.int32)}
+                "substep_contact": jnp.zeros((n,), bool), "bad_action": jnp.array(False),
+                "calls": jnp.zeros((), jnp.int32)}
         z = jnp.zeros((), jnp.float32)
-        metrics = {"area_m2": z, "path_length_m": z, "apl_m": z, "pf_percent": z, "collisions": z,
-                   "policy_calls": z}
+        metrics = {"area_m2": z, "path_length_m": z, "apl_m": z, "pf_percent": z, "contact_percent": z,
+                   "collisions": z, "policy_calls": z}
         return _State({"rgb": self._frame(pose, 0)}, info, metrics)
 
     def step(self, state, wp):

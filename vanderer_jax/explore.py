@@ -42,7 +42,8 @@ class EpisodeTrace(NamedTuple):
     chosen: jax.Array  # (calls,)
     guided: jax.Array  # (calls,)
     nonfinite: jax.Array  # (calls,)
-    in_collision: jax.Array  # (calls,)
+    in_collision: jax.Array  # (calls,) the car ends the call in collision
+    contact_steps: jax.Array  # (calls,) simulation steps of the call that ended in collision
     area_m2: jax.Array  # (calls,) explored area after each call
     path_length_m: jax.Array  # (calls,)
     executed_novelty: jax.Array  # (calls,) the executed plan's score (nan unless scored)
@@ -57,7 +58,8 @@ def _pose(state):
 
 def _record(state, wp, info):
     return (state.info["substep_xy"], _pose(state), wp, info.candidates, info.novelty, info.chosen,
-            info.guided, info.nonfinite, state.info["in_collision"], state.metrics["area_m2"],
+            info.guided, info.nonfinite, state.info["in_collision"],
+            jnp.sum(state.info["substep_contact"]).astype(jnp.int32), state.metrics["area_m2"],
             state.metrics["path_length_m"], info.executed_novelty,
             jnp.asarray(False) if info.nonfinite_frame is None else info.nonfinite_frame,
             state.info["bad_action"])
@@ -275,10 +277,11 @@ class Explorer:
         return self._step(self.params, jax.device_put(state, self.device), self._key(key))
 
     def metrics(self, state: ExplorerState) -> dict[str, float]:
-        """Area (m^2), path length (m), APL (m), PF (%), collisions and calls so far."""
+        """Area (m^2), path length (m), APL (m), PF (%), contact share (%), collisions and calls so far."""
         m = {k: float(v) for k, v in state.env_state.metrics.items()}
         return {"area_m2": m["area_m2"], "path_length_m": m["path_length_m"], "apl_m": m["apl_m"],
-                "pf_percent": m["pf_percent"], "collisions": int(m.get("collisions", 0)),
+                "pf_percent": m["pf_percent"], "contact_percent": m["contact_percent"],
+                "collisions": int(m.get("collisions", 0)),
                 "policy_calls": int(m["policy_calls"])}
 
     def compiles(self) -> int:
@@ -294,6 +297,7 @@ def summarize(state, trace: EpisodeTrace) -> dict[str, Any]:
         "path_length_m": m["path_length_m"],
         "apl_m": m["apl_m"],
         "pf_percent": m["pf_percent"],
+        "contact_percent": m.get("contact_percent", float("nan")),
         "collisions": m.get("collisions", float("nan")),
         "policy_calls": int(m["policy_calls"]),
         "guided_fraction": float(jnp.mean(trace.guided.astype(jnp.float32))),

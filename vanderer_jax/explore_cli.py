@@ -1,6 +1,6 @@
 """`vanderer explore`: run one exploration with the shipped weights and write a run folder.
 
-Writes metrics.json (area_m2, path_length_m, apl_m, pf_percent, collisions, policy_calls,
+Writes metrics.json (area_m2, path_length_m, apl_m, pf_percent, contact_percent, collisions, policy_calls,
 nonfinite_calls, nonfinite_frames, bad_action, seconds per call, `partial`, `calls_done`, and the full preset under `config`),
 trajectory.npz (positions at every simulation step), decisions.npz (per call: the candidates, their
 scores, the executed plan), map.png (top-down map: red path, green start star, blue end star),
@@ -303,7 +303,7 @@ def run(args) -> int:
         print(f"interrupted after {done} of {args.calls} calls; partial results in {args.out}", file=sys.stderr)
         return 130
     print(json.dumps({k: metrics[k] for k in ("area_m2", "path_length_m", "apl_m", "pf_percent",
-                                               "policy_calls", "policy_call_s_median")}, indent=2))
+                                               "contact_percent", "policy_calls", "policy_call_s_median")}, indent=2))
     print(f"wrote {args.out}/metrics.json, trajectory.npz, decisions.npz, map.png" + (", video.mp4" if args.video else ""))
     return 0
 
@@ -342,7 +342,8 @@ def write_run(args, cfg, info, state, trace, timing, video, wall, done, partial)
     positions = np.concatenate([start[None, :2], positions], axis=0)
     np.savez_compressed(os.path.join(args.out, "trajectory.npz"), positions=positions,
                         poses=np.asarray(trace.poses), waypoints=np.asarray(trace.waypoints),
-                        guided=np.asarray(trace.guided), in_collision=np.asarray(trace.in_collision))
+                        guided=np.asarray(trace.guided), in_collision=np.asarray(trace.in_collision),
+                        contact_steps=np.asarray(trace.contact_steps))
     one = jax.tree.map(lambda x: np.asarray(x)[None], trace)  # decisions_npz reads run i of a batch
     atomic_write_bytes(os.path.join(args.out, "decisions.npz"), decisions_npz(one, 0))
     town = towns.get_town(args.town)

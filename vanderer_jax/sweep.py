@@ -550,6 +550,7 @@ def run_sweep(specs: list[RunSpec], base_cfg: Preset, out_dir: str, num_calls: i
                     "positions": np.round(trace.positions[i].reshape(-1, 2), 2).tolist(),
                     "start_pose": trace.start_pose[i].tolist(),
                     "guided": trace.guided[i].astype(int).tolist(),
+                    "contact_steps": np.asarray(trace.contact_steps[i]).astype(int).tolist(),
                     "executed_novelty": [None if not np.isfinite(v) else round(float(v), 4)
                                          for v in np.asarray(trace.executed_novelty[i])],
                 }

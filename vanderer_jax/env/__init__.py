@@ -7,8 +7,8 @@ import brax or MJX):
   (env.py): reset / reset_at / step, in_collision, render_pose.
 - `get_town`, `TOWN_NAMES`, `Town` (towns.py).
 - `PIDParams`, `PIDState`, `pid_control`, `robot_to_world`, `world_to_robot` (controller.py).
-- `CoverageState`, `init_coverage`, `update_coverage`, `area_m2`, `apl`, `pf_percent`
-  (coverage.py).
+- `CoverageState`, `init_coverage`, `update_coverage`, `area_m2`, `apl`, `pf_percent`,
+  `contact_percent` (coverage.py).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ _EXPORTS = {
     "init_pid_state": "controller", "robot_to_world": "controller", "world_to_robot": "controller",
     "CoverageState": "coverage", "init_coverage": "coverage", "update_coverage": "coverage",
     "area_m2": "coverage", "apl": "coverage", "pf_percent": "coverage",
+    "contact_percent": "coverage",
 }
 
 __all__ = sorted(_EXPORTS)

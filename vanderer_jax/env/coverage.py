@@ -13,6 +13,10 @@
   Points outside the grid are not marked (they still count in the path length).
 * Area = cell_size^2 x unique cells; APL = area / path length (0 for a zero path);
   PF = 100 x (policy calls during which a new collision began) / policy calls (0 before any call).
+* Contact share = 100 x simulation steps that end with the car in collision / simulation steps.
+  PF counts a contact once, however long it lasts: a car that grinds along a curb for a whole run
+  has one onset and a PF near 0, and only the contact share shows it (docs/results.md, "What the
+  car hits"). Both use the env's footprint test.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ class CoverageState(NamedTuple):
     collisions: jax.Array  # int32 () collision onsets (simulation steps where a contact began)
     collision_calls: jax.Array  # int32 () policy calls during which >= 1 collision began
     policy_calls: jax.Array  # int32 ()
+    contact_steps: jax.Array  # int32 () simulation steps that ended with the car in collision
+    sim_steps: jax.Array  # int32 () simulation steps recorded
 
 
 def grid_for_extent(extent, cell_size: float = 4.0, margin: float = 0.0):
@@ -68,7 +74,8 @@ def init_coverage(origin, valid_shape, grid_shape: tuple[int, int], cell_size: f
         valid=jnp.asarray(valid_shape, jnp.int32).reshape(2),
         cell_size=jnp.asarray(cell_size, jnp.float32),
         num_cells=z(jnp.int32), path_length=z(jnp.float32), collisions=z(jnp.int32),
-        collision_calls=z(jnp.int32), policy_calls=z(jnp.int32))
+        collision_calls=z(jnp.int32), policy_calls=z(jnp.int32), contact_steps=z(jnp.int32),
+        sim_steps=z(jnp.int32))
 
 
 def cell_of(state: CoverageState, xy: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -138,12 +145,16 @@ def mark_point(state: CoverageState, xy: jax.Array) -> CoverageState:
     return update_coverage(state, xy, xy, max_crossings=1)
 
 
-def record_call(state: CoverageState, onsets: jax.Array) -> CoverageState:
-    """Close one policy call: `onsets` = number of collision onsets during it."""
+def record_call(state: CoverageState, onsets: jax.Array, contact_steps: jax.Array,
+                steps: int | jax.Array) -> CoverageState:
+    """Close one policy call of `steps` simulation steps: `onsets` collision onsets began during
+    it, and `contact_steps` of its steps ended with the car in collision."""
     onsets = jnp.asarray(onsets, jnp.int32)
     return state._replace(collisions=state.collisions + onsets,
                           collision_calls=state.collision_calls + (onsets > 0).astype(jnp.int32),
-                          policy_calls=state.policy_calls + 1)
+                          policy_calls=state.policy_calls + 1,
+                          contact_steps=state.contact_steps + jnp.asarray(contact_steps, jnp.int32),
+                          sim_steps=state.sim_steps + jnp.asarray(steps, jnp.int32))
 
 
 def area_m2(state: CoverageState) -> jax.Array:
@@ -162,8 +173,14 @@ def pf_percent(state: CoverageState) -> jax.Array:
     return jnp.where(n > 0, 100.0 * state.collision_calls / jnp.maximum(n, 1), 0.0).astype(jnp.float32)
 
 
+def contact_percent(state: CoverageState) -> jax.Array:
+    """Percentage of simulation steps that ended with the car in collision (0 before any step)."""
+    n = state.sim_steps
+    return jnp.where(n > 0, 100.0 * state.contact_steps / jnp.maximum(n, 1), 0.0).astype(jnp.float32)
+
+
 def metrics(state: CoverageState) -> dict[str, jax.Array]:
     return {"area_m2": area_m2(state), "path_length_m": state.path_length, "apl_m": apl(state),
             "collisions": state.collisions.astype(jnp.float32),
             "policy_calls": state.policy_calls.astype(jnp.float32),
-            "pf_percent": pf_percent(state)}
+            "pf_percent": pf_percent(state), "contact_percent": contact_percent(state)}

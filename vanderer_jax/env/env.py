@@ -15,14 +15,17 @@ Conventions
 * `State.reward` = area newly covered during the call (m^2); `State.done` = 0 (runs are a fixed
   number of calls; wrap with brax's EpisodeWrapper for episodes).
 * `State.metrics` (cumulative over the run, float32): `area_m2`, `path_length_m`, `apl_m`,
-  `collisions` (collision onsets), `policy_calls`, `pf_percent` (DESIGN.md section 3).
+  `collisions` (collision onsets), `policy_calls`, `pf_percent` (DESIGN.md section 3),
+  `contact_percent` (the share of simulation steps that end in collision: PF counts a contact
+  once however long it lasts).
 * `State.info` (for drivers and evaluation, never for the policy): `pose` (3,) [x, y, yaw],
   `substep_xy` (substeps, 2) the car position after every simulation step of the last call,
   `coverage` (CoverageState), `in_collision` (bool, exact footprint test at the current pose),
   `collision_onsets` (int32, during the last call), `town` (int32 index into `env.town_names`),
   `bad_action` (bool: the waypoints were not finite; the car then brakes where it is),
   `substep_pose` (substeps, 3) the pose after every simulation step and `substep_onset`
-  (substeps,) bool, whether a collision began at that step (for the collision analysis).
+  (substeps,) bool, whether a collision began at that step, `substep_contact` (substeps,) bool,
+  whether the car was in collision after it (for the collision analysis).
 * `State.pipeline_state` is an `EnvCore` holding everything `step` reads (MJX data, controller
   state, coverage, collision latch, town index). brax's AutoResetWrapper restores only
   `pipeline_state` and `obs`, so keeping all dynamic state there makes auto-reset exact;
@@ -318,6 +321,7 @@ class VandererEnv(Env):
         info["bad_action"] = jnp.zeros((), bool)
         info["substep_pose"] = jnp.broadcast_to(pose, (self.cfg.substeps, 3))
         info["substep_onset"] = jnp.zeros((self.cfg.substeps,), bool)
+        info["substep_contact"] = jnp.broadcast_to(latch, (self.cfg.substeps,))
         zero = jnp.zeros((), jnp.float32)
         return State(pipeline_state=core, obs=obs, reward=zero, done=zero,
                      metrics=cov.metrics(c), info=info)
@@ -351,13 +355,13 @@ class VandererEnv(Env):
             onset = hit & ~latch
             latch = hit | (latch & ~clear)
             c = cov.update_coverage(c, pose[:2], new[:2])
-            return (d, cs, c, latch), (new, onset)
+            return (d, cs, c, latch), (new, onset, hit)
 
         carry0 = (core.data, ctl.begin_call(core.ctrl), core.coverage, core.latch)
-        (d, cs, c, latch), (poses, onsets) = jax.lax.scan(substep, carry0, None, length=self.cfg.substeps)
+        (d, cs, c, latch), (poses, onsets, hits) = jax.lax.scan(substep, carry0, None, length=self.cfg.substeps)
         xy = poses[:, :2]
         n_onsets = jnp.sum(onsets).astype(jnp.int32)
-        c = cov.record_call(c, n_onsets)
+        c = cov.record_call(c, n_onsets, jnp.sum(hits), self.cfg.substeps)
         core = EnvCore(data=d, ctrl=cs, coverage=c, latch=latch, town=core.town)
         pose = self._pose(d)
         obs = {"rgb": self._render(tab, pose)}
@@ -365,7 +369,7 @@ class VandererEnv(Env):
         info = dict(state.info)  # keep what wrappers put there
         info.update(self._info(core, pose, xy, hit_now, n_onsets))
         info["bad_action"] = ~finite
-        info["substep_pose"], info["substep_onset"] = poses, onsets
+        info["substep_pose"], info["substep_onset"], info["substep_contact"] = poses, onsets, hits
         return state.replace(pipeline_state=core, obs=obs, reward=cov.area_m2(c) - area0,
                              done=jnp.zeros_like(state.done), metrics=cov.metrics(c), info=info)
 
