@@ -273,3 +273,22 @@ def test_contact_spans_and_slip():
     # a body yawed 30 degrees right of its motion along +x slips +30; standing still counts 0
     poses = np.array([[0, 0, -np.pi / 6], [1, 0, -np.pi / 6], [1, 0, -np.pi / 6]])
     np.testing.assert_allclose(C.slip_deg(poses), [0.0, 30.0, 0.0], atol=1e-9)
+
+
+def test_curb_recovery_geometry():
+    import curb_recovery as CR
+
+    # a lane along +x through (10, 5): the car 0.5 m right of it, its body 10 degrees right
+    pt = np.array([10.0, 5.0, 1.0, 0.0])
+    poses = CR.state_poses(pt, 0.5, 10.0)
+    np.testing.assert_allclose(poses[-1], [10.0, 4.5, -np.radians(10.0)], atol=1e-6)
+    np.testing.assert_allclose(poses[:, 0], [10 - 13.5, 10 - 9.0, 10 - 4.5, 10.0], atol=1e-5)
+    assert np.allclose(poses[:, 1], 4.5) and np.allclose(poses[:, 2], poses[-1, 2])
+    # a plan straight along that body runs further right: 5 m ahead, +5 sin(10 deg)
+    off = CR.plan_offsets(poses[-1].astype(np.float64), pt, np.array([[5.0, 0.0], [10.0, 0.0]]))
+    np.testing.assert_allclose(off, 0.5 + np.array([5.0, 10.0]) * np.sin(np.radians(10.0)), atol=1e-5)
+    # the curb placement touches the curb: in contact a hair to the right, clear a hair to the left
+    w = 3.5
+    o = CR.curb_offset(w, 20.0)
+    assert CR.into_curb(np.array([o + 1e-3]), np.array([20.0]), w)[0]
+    assert not CR.into_curb(np.array([o - 1e-3]), np.array([20.0]), w)[0]
