@@ -59,6 +59,12 @@ def main(argv=None) -> int:
                    help="policy, with --init-from: keep the init's context encoder and train the denoiser "
                         "alone on encodings computed once (a step costs ~1 %% of a full one on the cpu "
                         "preset); checkpoints and log get the suffix _frozen")
+    p.add_argument("--augment", type=int, default=0, metavar="N",
+                   help="policy, with --freeze-context and --recovery-length: N more windows rendered at "
+                        "perturbed poses (turned up to --augment-yaw-deg off the lane, shifted up to the "
+                        "curb; train/augment.py), labelled with the way back; suffix _augN")
+    p.add_argument("--augment-yaw-deg", type=float, default=30.0)
+    p.add_argument("--augment-offset-m", type=float, default=1.0)
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate (default: the net's; with --init-from, half of it)")
     p.add_argument("--export-checkpoint", default=None, metavar="DIR",
@@ -109,6 +115,10 @@ def main(argv=None) -> int:
         p.error("--init-from is for --net policy")
     if args.freeze_context and not args.init_from:
         p.error("--freeze-context needs --init-from (the policy whose context encoder is kept)")
+    if args.augment and not (args.freeze_context and args.recovery_length and args.net == "policy"):
+        p.error("--augment is for --net policy with --freeze-context and --recovery-length")
+    if args.augment < 0 or not 0 < args.augment_yaw_deg < 90 or args.augment_offset_m < 0:
+        p.error("--augment must be >= 0, --augment-yaw-deg in (0, 90), --augment-offset-m >= 0")
     tc = _train_config(args)
     run_tag = _run_tag(args)
     log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
@@ -147,6 +157,45 @@ def main(argv=None) -> int:
     return 0
 
 
+def _perturbed_windows(args, preset, train, futures, init, man, vcfg, log) -> dict:
+    """`--augment` windows of the train split (data/recovery.perturbed_windows), rendered and encoded
+    by the init's context encoder (train/augment.py); kept beside the data, so a resumed run reads
+    them."""
+    import numpy as np
+
+    from vanderer_jax import weights as W
+    from vanderer_jax import pretrained
+    from vanderer_jax.data import dataset as ds
+    from vanderer_jax.data import recovery
+    from vanderer_jax.env import make_env
+    from vanderer_jax.train import augment
+    from vanderer_jax.train import trainers as tr
+
+    path = os.path.join(args.data, f"augment_{str(man.get('sha256'))[:12]}_{args.augment}_"
+                                   f"{args.augment_yaw_deg:g}_{args.augment_offset_m:g}_s{args.seed}.npz")
+    if os.path.exists(path):
+        with np.load(path) as z:
+            log(f"augment: {len(z['features'])} perturbed windows read from {path}")
+            return {k: z[k] for k in ("features", "futures", "town")}
+    t = time.time()
+    h, c = preset.policy.horizon, preset.policy.context_frames
+    idx = ds.window_index(train.drive, train.step, c, h)
+    frames, ctx, fut = recovery.perturbed_windows(
+        train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
+        args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
+        yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m)
+    vae, _ = W.load_weights("vae", pretrained.param_templates(preset, "random").vae, weights_dir=args.weights)
+    vae = tr.cast_floats(vae, "float32")
+    env = make_env(tuple(train.town_names), preset.env)
+    feats = augment.perturbed_features(env, vae, vcfg, init, preset.policy,
+                                       np.asarray(train.town)[frames], ctx, progress=args.progress)
+    town = np.asarray(train.town)[frames].astype(np.int32)
+    np.savez(path + ".tmp.npz", features=feats, futures=fut, town=town, frames=frames)
+    os.replace(path + ".tmp.npz", path)
+    log(f"augment: {len(frames)} perturbed windows rendered and encoded in {time.time() - t:.1f}s -> {path}")
+    return {"features": feats, "futures": fut, "town": town}
+
+
 def _train_config(args):
     """The net's TrainConfig with this run's batch size, seed and peak rate (half the net's after
     `--init-from`, unless `--lr`)."""
@@ -171,7 +220,8 @@ def _load_policy(preset, weights_dir):
 def _run_tag(args) -> str:
     """What tells this run's checkpoints and log from another's on the same data."""
     return (("_warm" if args.init_from else "") + ("_frozen" if args.freeze_context else "")
-            + (f"_rec{args.recovery_length:g}" if args.recovery_length else ""))
+            + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
+            + (f"_aug{args.augment}" if getattr(args, "augment", 0) else ""))
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -277,7 +327,12 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         warm = {"init_from": {"sha256": man.get("sha256"), "steps": man.get("steps"), "epochs": man.get("epochs"),
                               "data_hash": man.get("data_hash"), "town_hash": man.get("town_hash")}}
     warm = {**warm, **labels}
-    base, done = stage("policy", args.steps, tc=tc, init=init)
+    extra = None
+    if args.augment:
+        extra = _perturbed_windows(args, preset, train, futures, init, man, vcfg, log)
+        warm["augment"] = {"windows": int(len(extra["features"])), "yaw_max_deg": args.augment_yaw_deg,
+                           "offset_max_m": args.augment_offset_m}
+    base, done = stage("policy", args.steps, tc=tc, init=init, extra_train=extra)
     if not done:
         return 3
     _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest, warm)
@@ -288,7 +343,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         if time.time() >= deadline:
             log(f"out of budget before the {town} fine-tune; run again to resume")
             return 3
-        res, done = stage(f"policy_{town}", ft_steps, tc=ft_tc, init=base.params, town=town)
+        res, done = stage(f"policy_{town}", ft_steps, tc=ft_tc, init=base.params, town=town, extra_train=extra)
         if not done:
             return 3
         _save(args, f"policy_{town}", res, preset.policy, preset, m, towns, vae_manifest,

@@ -464,3 +464,37 @@ def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
     _, a_rec = ds.sample_policy_batch(key, obs, poses, index, 16, pcfg, futures=fut)
     np.testing.assert_allclose(a_same, a_driven, atol=1e-6)
     assert not np.allclose(a_rec, a_driven)
+
+
+def test_perturbed_windows_turn_and_shift_the_car_and_label_the_way_back():
+    """Along a long lane of town01: each perturbed window's car is turned <= the yaw bound and
+    shifted with its stadium clear of the curb, its context carries the perturbation whole or
+    ramped in from the driven oldest pose, and its labels start at the perturbed pose and bring
+    the offset back as o exp(-s / L)."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town01")
+    lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    pts = towns._resample(np.asarray(lane, np.float64), 5.0)
+    tan = towns._tangents(pts)
+    n = len(pts)
+    poses = np.concatenate([pts, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
+    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    index = ds.window_index(drive, step, 4, 8)
+    frames, ctx, fut = recovery.perturbed_windows(poses, drive, step, tid, ("town01",), index, 12, 8, 5.0,
+                                                  np.random.default_rng(0), yaw_max_deg=30.0, offset_max_m=1.0)
+    assert len(frames) == len(set(frames.tolist())) > 3 and ctx.shape == (len(frames), 4, 3)
+    np.testing.assert_array_equal(fut[:, 0], ctx[:, -1])
+    psi = np.degrees(poses[frames, 2] - ctx[:, -1, 2])
+    assert np.all(np.abs(psi) <= 30.0 + 1e-4) and np.abs(psi).max() > 5.0
+    ok, off, _ = recovery.open_road_offsets(ctx[:, -1].astype(np.float64), town)
+    r, half = towns.CAR_WIDTH / 2, towns.CAR_LENGTH / 2 - towns.CAR_WIDTH / 2
+    assert ok.all() and np.all(np.abs(off) <= town.lane_width / 2 - r - half * np.abs(np.sin(np.radians(psi))) + 1e-4)
+    # the oldest context pose: the driven one (ramped) or perturbed alike (whole)
+    d_old = np.linalg.norm(ctx[:, 0, :2] - poses[frames - 3, :2], axis=1)
+    d_now = np.linalg.norm(ctx[:, -1, :2] - poses[frames, :2], axis=1)
+    ramped = d_old < 1e-5
+    assert np.all(ramped | (np.abs(d_old - d_now) < 1e-3))
+    # the labels come back: one call ahead the offset is o exp(-5 m / 5 m) (where the lane matcher sees it)
+    ok1, off1, _ = recovery.open_road_offsets(fut[:, 1].astype(np.float64), town)
+    np.testing.assert_allclose(off1[ok1], off[ok1] * np.exp(-1.0), atol=0.05)

@@ -189,6 +189,21 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
     with pytest.raises(ValueError, match="needs init"):
         tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=5, progress=False,
                             freeze_context=True)
+    # windows that are no frames of the data (augment.perturbed_features) train beside them, per town too
+    h = cfg.horizon
+    fut = np.asarray(train.poses)[np.minimum(np.arange(len(train))[:, None] + np.arange(h + 1), len(train) - 1)]
+    extra = {"features": rng.normal(size=(6, feat.shape[1])).astype(np.float32),
+             "futures": fut[idx[:6]], "town": np.array([0, 0, 0, 1, 1, 1])}
+    r2 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=4,
+                             progress=False, freeze_context=True, futures_train=fut, extra_train=extra)
+    assert r2.info["extra_windows"] == 6 and r2.info["windows"] == idx.size + 6
+    r3 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
+                             progress=False, freeze_context=True, futures_train=fut, extra_train=extra,
+                             town="town02")
+    assert r3.info["extra_windows"] == 3
+    with pytest.raises(ValueError, match="freeze_context"):
+        tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
+                            progress=False, futures_train=fut, extra_train=extra)
 
 
 def test_world_model_trainer_few_steps(synth):

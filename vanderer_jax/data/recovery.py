@@ -121,3 +121,58 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
     fut = poses[j].copy()
     fut[..., :2] += vec
     return fut.astype(np.float32), relabel
+
+
+def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horizon: int, length_m: float,
+                      rng: np.random.Generator, context_frames: int = 4, yaw_max_deg: float = 30.0,
+                      offset_max_m: float = 1.0):
+    """Windows of states the expert never drives: the car turned up to `yaw_max_deg` off its
+    lane and shifted up to `offset_max_m` sideways (up to touching the right curb), labelled with
+    the way back (`recovery_futures` from the perturbed pose). The car the policy drives into the
+    curb ends up there, its body turned into it, and a policy that saw only the expert's aligned
+    views keeps planning along its body, into the curb (experiments/curb_recovery.py).
+
+    From `n` distinct open-road windows of `index` (frames whose windows `recovery_futures`
+    relabels): yaw error psi ~ U(-max, max) (+ = turned right) and shift d ~ U(-max, max) (+ =
+    right), the resulting offset clipped so that the car's collision stadium (mjcf: radius
+    CAR_WIDTH / 2, CAR_LENGTH / 2 - CAR_WIDTH / 2 between the centres) stays clear of a curb at
+    lane_width / 2. The context frames (oldest first) carry the perturbation either whole (a car
+    sliding along a curb) or ramped in from none at the oldest frame (a car drifting off), half
+    each. Returns (frames (n,) the windows' current frames, context poses (n, context_frames, 3)
+    to render, ending with the perturbed current pose, futures (n, horizon + 1, 3))."""
+    from vanderer_jax.env import towns as towns_mod
+
+    poses = np.asarray(poses, np.float64)
+    index = np.asarray(index)
+    fut_all, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m)
+    ok = np.zeros(len(poses), bool)
+    normal = np.zeros((len(poses), 2))
+    offset = np.zeros(len(poses))
+    for tid, name in enumerate(town_names):
+        sel = np.flatnonzero(np.asarray(town) == tid)
+        if len(sel):
+            ok[sel], offset[sel], normal[sel] = open_road_offsets(poses[sel], towns_mod.get_town(name))
+    offs = np.arange(-(context_frames - 1), 1)
+    cand = index[relabel[index] & np.all(ok[index[:, None] + offs], axis=1)]
+    if cand.size == 0:
+        raise ValueError("perturbed_windows: no open-road windows to perturb")
+    frames = np.sort(rng.choice(cand, size=min(int(n), cand.size), replace=False))
+    m = len(frames)
+    psi = np.radians(rng.uniform(-yaw_max_deg, yaw_max_deg, m))
+    shift = rng.uniform(-offset_max_m, offset_max_m, m)
+    width = np.array([towns_mod.get_town(town_names[int(t)]).lane_width for t in np.asarray(town)[frames]])
+    r, half = towns_mod.CAR_WIDTH / 2, towns_mod.CAR_LENGTH / 2 - towns_mod.CAR_WIDTH / 2
+    limit = width / 2 - r - half * np.abs(np.sin(psi))
+    o0 = offset[frames]
+    shift = np.clip(o0 + shift, -limit, limit) - o0
+    whole = rng.random(m) < 0.5
+    ramp = np.where(whole[:, None], 1.0, np.linspace(0.0, 1.0, context_frames)[None])  # (m, C)
+    j = frames[:, None] + offs  # (m, C)
+    ctx = poses[j].copy()
+    ctx[..., :2] += (shift[:, None] * ramp)[..., None] * normal[j]
+    ctx[..., 2] -= psi[:, None] * ramp
+    # the labels from the perturbed pose: the driven future's progress, the way back from there
+    pert = poses.copy()
+    pert[frames] = ctx[:, -1]
+    fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m)
+    return frames, ctx.astype(np.float32), fut[frames]

@@ -577,14 +577,20 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
                      tc: TrainConfig | None = None, steps=None, budget_s=None, deadline=None,
                      ckpt_path=None, log_path=None, progress=True, log=print, seed: int = 0,
                      cache: dict | None = None, resume: bool = True, futures_train=None, futures_val=None,
-                     freeze_context: bool = False):
+                     freeze_context: bool = False, extra_train: dict | None = None):
     """Train `kind` = "policy" (our DP; obs = latents) or "nomad" (obs = uint8 frames) on the
     windows of `train` (of one `town` for a fine-tune, starting from `init`); `futures_*`
     (N, H+1, 3): per-frame label windows (`data.recovery.recovery_futures`) in place of the
     driven poses. `freeze_context`: keep `init`'s context encoder and train the denoiser alone,
-    on encodings computed once (`_train_denoiser`). Returns a StageResult."""
+    on encodings computed once (`_train_denoiser`). `extra_train` (with `freeze_context`): more
+    training windows that are no frames of `train`, {"features": (n, D) their contexts encoded by
+    `init`'s encoder, "futures": (n, H+1, 3) their label windows, "town": (n,) indices into
+    `train.town_names`} (the perturbed windows of `augment.perturbed_features`). Returns a
+    StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
+    if extra_train is not None and not freeze_context:
+        raise ValueError("extra_train holds encoded contexts: it needs freeze_context=True")
     tc = tc or DEFAULTS[kind]
     if init is not None and tc is DEFAULTS[kind]:
         tc = dataclasses.replace(tc, lr=tc.lr * FINETUNE_LR_FRAC)
@@ -592,7 +598,7 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         return _train_denoiser(kind, train, val, obs_train, obs_val, cfg, init=init, town=town, tc=tc,
                                steps=steps, budget_s=budget_s, deadline=deadline, ckpt_path=ckpt_path,
                                log_path=log_path, progress=progress, log=log, cache=cache, resume=resume,
-                               futures_train=futures_train, futures_val=futures_val)
+                               futures_train=futures_train, futures_val=futures_val, extra_train=extra_train)
     key = jax.random.PRNGKey(seed)
     if kind == "policy":
         params, lf, sf = policy_task(cfg, latent_shape, key, tc, init=init)
@@ -637,8 +643,24 @@ def _fingerprint(tree) -> str:
     return h.hexdigest()[:16]
 
 
+def _append_windows(data: dict, idx: np.ndarray, train, extra: dict, town: str | None, futures_train):
+    """The window data with `extra`'s windows (of `town`, or all) appended after the frames."""
+    if futures_train is None:
+        raise ValueError("extra_train windows come with their own labels: pass futures_train too")
+    keep = np.arange(len(extra["features"]))
+    if town is not None:
+        keep = keep[np.asarray(extra["town"])[keep] == train.town_names.index(town)]
+    n = len(train)
+    obs = np.concatenate([np.asarray(data["obs"]), np.asarray(extra["features"], np.float32)])
+    fut = np.concatenate([np.asarray(futures_train, np.float32), np.asarray(extra["futures"], np.float32)])
+    poses = np.concatenate([np.asarray(data["poses"]), np.asarray(extra["futures"], np.float32)[:, 0]])
+    idx = np.concatenate([idx, n + keep]).astype(np.int32)
+    return window_data(obs, poses, idx, futures=fut), idx
+
+
 def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc, steps, budget_s, deadline,
-                    ckpt_path, log_path, progress, log, cache, resume, futures_train, futures_val):
+                    ckpt_path, log_path, progress, log, cache, resume, futures_train, futures_val,
+                    extra_train=None):
     """`train_policy_net` with `init`'s context encoder frozen: every window's context is encoded
     once (`context_features`; kept in `cache` across the per-town fine-tunes, keyed by the encoder's
     weights), and only the denoiser trains, on (encoding, label) pairs. An optimiser step then costs
@@ -664,6 +686,8 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
     feat_val = features("val", val, obs_val) if val is not None and len(val) else None
     data, vdata, idx = _window_splits(train, val, features("train", train, obs_train), feat_val, cfg, town,
                                       futures_train, futures_val)
+    if extra_train is not None:
+        data, idx = _append_windows(data, idx, train, extra_train, town, futures_train)
 
     def loss_fn(unet, batch, k):
         return policy.denoiser_loss(unet, cfg, batch[0], batch[1], k)
@@ -677,6 +701,7 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
             val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,
             cache=cache, cache_key=("denoiser", kind, cfg), resume=resume)
     info = {**r.summary(), "windows": int(idx.size), "town": town, "finetune": True, "frozen_context": True,
+            "extra_windows": int(idx.size - np.sum(idx < len(train))),
             "epochs": _epochs(r.steps_this_run, tc.batch_size, idx.size), "train_config": dataclasses.asdict(tc)}
     # the encodings are the frozen encoder's, so a policy is evaluated by its denoiser
     evaluate = None if r.evaluate is None else (lambda p: r.evaluate(p.unet))
