@@ -63,6 +63,8 @@ def main(argv=None) -> int:
                    help="policy, with --freeze-context and --recovery-length: N more windows rendered at "
                         "perturbed poses (turned up to --augment-yaw-deg off the lane, shifted up to the "
                         "curb; train/augment.py), labelled with the way back; suffix _augN")
+    p.add_argument("--augment-repeat", type=int, default=1,
+                   help="each perturbed window is drawn this many times as often as a frame's window")
     p.add_argument("--augment-yaw-deg", type=float, default=30.0)
     p.add_argument("--augment-offset-m", type=float, default=1.0)
     p.add_argument("--lr", type=float, default=None,
@@ -117,8 +119,9 @@ def main(argv=None) -> int:
         p.error("--freeze-context needs --init-from (the policy whose context encoder is kept)")
     if args.augment and not (args.freeze_context and args.recovery_length and args.net == "policy"):
         p.error("--augment is for --net policy with --freeze-context and --recovery-length")
-    if args.augment < 0 or not 0 < args.augment_yaw_deg < 90 or args.augment_offset_m < 0:
-        p.error("--augment must be >= 0, --augment-yaw-deg in (0, 90), --augment-offset-m >= 0")
+    if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90 or args.augment_offset_m < 0:
+        p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90), "
+                "--augment-offset-m >= 0")
     tc = _train_config(args)
     run_tag = _run_tag(args)
     log_path = os.path.join(args.data, f"train_{args.net}{run_tag}.jsonl")
@@ -157,7 +160,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _perturbed_windows(args, preset, train, futures, init, man, vcfg, log) -> dict:
+def _perturbed_windows(args, preset, train, init, man, vcfg, log) -> dict:
     """`--augment` windows of the train split (data/recovery.perturbed_windows), rendered and encoded
     by the init's context encoder (train/augment.py); kept beside the data, so a resumed run reads
     them."""
@@ -221,7 +224,7 @@ def _run_tag(args) -> str:
     """What tells this run's checkpoints and log from another's on the same data."""
     return (("_warm" if args.init_from else "") + ("_frozen" if args.freeze_context else "")
             + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
-            + (f"_aug{args.augment}" if getattr(args, "augment", 0) else ""))
+            + (f"_aug{args.augment}x{args.augment_repeat}" if getattr(args, "augment", 0) else ""))
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -329,9 +332,10 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
     warm = {**warm, **labels}
     extra = None
     if args.augment:
-        extra = _perturbed_windows(args, preset, train, futures, init, man, vcfg, log)
+        extra = {**_perturbed_windows(args, preset, train, init, man, vcfg, log),
+                 "repeat": args.augment_repeat}
         warm["augment"] = {"windows": int(len(extra["features"])), "yaw_max_deg": args.augment_yaw_deg,
-                           "offset_max_m": args.augment_offset_m}
+                           "offset_max_m": args.augment_offset_m, "repeat": args.augment_repeat}
     base, done = stage("policy", args.steps, tc=tc, init=init, extra_train=extra)
     if not done:
         return 3

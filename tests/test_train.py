@@ -201,6 +201,10 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
                              progress=False, freeze_context=True, futures_train=fut, extra_train=extra,
                              town="town02")
     assert r3.info["extra_windows"] == 3
+    r4 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
+                             progress=False, freeze_context=True, futures_train=fut,
+                             extra_train={**extra, "repeat": 3})
+    assert r4.info["extra_windows"] == 6 and r4.info["windows"] == idx.size + 18
     with pytest.raises(ValueError, match="freeze_context"):
         tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
                             progress=False, futures_train=fut, extra_train=extra)

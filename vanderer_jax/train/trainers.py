@@ -585,8 +585,8 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     on encodings computed once (`_train_denoiser`). `extra_train` (with `freeze_context`): more
     training windows that are no frames of `train`, {"features": (n, D) their contexts encoded by
     `init`'s encoder, "futures": (n, H+1, 3) their label windows, "town": (n,) indices into
-    `train.town_names`} (the perturbed windows of `augment.perturbed_features`). Returns a
-    StageResult."""
+    `train.town_names`, optional "repeat": how many times as often each is drawn} (the perturbed
+    windows of `augment.perturbed_features`). Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
     if extra_train is not None and not freeze_context:
@@ -654,7 +654,8 @@ def _append_windows(data: dict, idx: np.ndarray, train, extra: dict, town: str |
     obs = np.concatenate([np.asarray(data["obs"]), np.asarray(extra["features"], np.float32)])
     fut = np.concatenate([np.asarray(futures_train, np.float32), np.asarray(extra["futures"], np.float32)])
     poses = np.concatenate([np.asarray(data["poses"]), np.asarray(extra["futures"], np.float32)[:, 0]])
-    idx = np.concatenate([idx, n + keep]).astype(np.int32)
+    # "repeat": each extra window is drawn that many times as often as a frame's window
+    idx = np.concatenate([idx, np.tile(n + keep, int(extra.get("repeat", 1)))]).astype(np.int32)
     return window_data(obs, poses, idx, futures=fut), idx
 
 
@@ -701,7 +702,7 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
             val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,
             cache=cache, cache_key=("denoiser", kind, cfg), resume=resume)
     info = {**r.summary(), "windows": int(idx.size), "town": town, "finetune": True, "frozen_context": True,
-            "extra_windows": int(idx.size - np.sum(idx < len(train))),
+            "extra_windows": int(np.unique(idx[idx >= len(train)]).size),
             "epochs": _epochs(r.steps_this_run, tc.batch_size, idx.size), "train_config": dataclasses.asdict(tc)}
     # the encodings are the frozen encoder's, so a policy is evaluated by its denoiser
     evaluate = None if r.evaluate is None else (lambda p: r.evaluate(p.unet))
