@@ -163,6 +163,15 @@ def measure(args, weights_dir, town_names, points, env, base):
     return rows
 
 
+def compact(row: dict) -> dict:
+    """A row for the JSON: its plans' means, not every plan."""
+    d10 = np.asarray(row["d_off_10m"])
+    return {k: row[k] for k in ("town", "state", "place", "yaw_deg")} | {
+        "offset0": round(float(row["offset0"]), 3), "d_off_5m": round(float(np.mean(row["d_off_5m"])), 3),
+        "d_off_10m": round(float(d10.mean()), 3), "right_10m": round(float(np.mean(d10 > 0)), 3),
+        "into_curb": round(float(np.mean(row["into_curb"])), 3), "plans": int(d10.size)}
+
+
 def table(rows) -> list[str]:
     lines = ["| placement | body yaw right of lane (deg) | offset now (m) | change 5 m ahead (m) | change 10 m ahead "
              "(m) | plans heading further right (10 m) | plans into the curb |", "|---|---|---|---|---|---|---|"]
@@ -220,7 +229,7 @@ def main(argv=None):
         rows = measure(args, w, town_names, points, env, base)
         name = w or "shipped (vanderer_jax/weights)"
         lines += [f"## {name}", ""] + table(rows) + [""]
-        result["policies"][name] = rows
+        result["policies"][name] = [compact(r) for r in rows]
     result["seconds"] = time.time() - t0
     lines.append(f"Wall time {result['seconds']:.0f} s.")
     write_results(args.out + f"_{args.preset}" + (f"_{args.tag}" if args.tag else ""), result, "\n".join(lines) + "\n")

@@ -24,17 +24,22 @@ EXTRAS = [("vanderer_nomad", None)]
 
 
 def table(results, methods, towns):
-    head = "| Method | Avg PF (%) | " + " | ".join(f"{t} Area | {t} APL" for t in towns) + " |"
-    sep = "|" + "---|" * (2 + 2 * len(towns))
+    # the contact share beside PF (PF counts a contact once however long it lasts); runs made
+    # before the env recorded it have none
+    head = ("| Method | Avg PF (%) | Avg contact share (%) | "
+            + " | ".join(f"{t} Area | {t} APL" for t in towns) + " |")
+    sep = "|" + "---|" * (3 + 2 * len(towns))
     lines = [head, sep]
     for m, c in methods:
-        pf, cells = [], []
+        pf, contact, cells = [], [], []
         for t in towns:
             rs = group(results, m, c, t)
             pf += [r["metrics"]["pf_percent"] for r in rs]
+            contact += [r["metrics"].get("contact_percent", float("nan")) for r in rs]
             cells.append(fmt(mean_std([r["metrics"]["area_m2"] for r in rs])))
             cells.append(fmt(mean_std([r["metrics"]["apl_m"] for r in rs]), 2))
-        lines.append(f"| {label(m, c)} | {fmt(mean_std(pf), 3)} | " + " | ".join(cells) + " |")
+        cs = "not recorded" if contact and np.isnan(contact).any() else fmt(mean_std(contact), 1)
+        lines.append(f"| {label(m, c)} | {fmt(mean_std(pf), 3)} | {cs} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
