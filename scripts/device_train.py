@@ -106,7 +106,20 @@ def parse(argv=None):
                    help="policy and nomad: recovery labels (data/recovery.py) for noise-injected data: the "
                         "future waypoints' lateral offsets decay to the lane centre as exp(-s / M) "
                         "(0: the driven poses)")
-    return p.parse_args(argv)
+    p.add_argument("--augment", type=int, default=0, metavar="N",
+                   help="policy, with --recovery-length: N more training windows rendered at perturbed poses "
+                        "(the car turned up to --augment-yaw-deg off its lane and shifted up to the curb, "
+                        "labelled with the way back; data/recovery.perturbed_windows, train/augment.py)")
+    p.add_argument("--augment-repeat", type=int, default=1,
+                   help="each perturbed window is drawn this many times as often as a frame's window")
+    p.add_argument("--augment-yaw-deg", type=float, default=30.0)
+    p.add_argument("--augment-offset-m", type=float, default=1.0)
+    args = p.parse_args(argv)
+    if args.augment and not args.recovery_length:
+        p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
+    if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
+        p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
+    return args
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -352,9 +365,34 @@ def main_train(args) -> int:
             log(f"recovery labels: {info}")
         return futures_by_horizon[horizon]
 
+    def perturbed(cfg) -> dict:
+        """--augment windows of the train split, rendered here and encoded by the VAE."""
+        from vanderer_jax.data import recovery
+        from vanderer_jax.env import make_env
+        from vanderer_jax.train import augment
+
+        t = time.time()
+        h, c = cfg.horizon, cfg.context_frames
+        idx = ds.window_index(train.drive, train.step, c, h)
+        frames, ctx, fut = recovery.perturbed_windows(
+            train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
+            args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
+            yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m)
+        env = make_env(tuple(train.town_names), preset.env)
+        town = np.asarray(train.town)[frames].astype(np.int32)
+        lat = augment.perturbed_latents(env, vae_params, vcfg, cfg, town, ctx, chunk=256)
+        info = {"windows": int(len(frames)), "repeat": args.augment_repeat, "yaw_max_deg": args.augment_yaw_deg,
+                "offset_max_m": args.augment_offset_m, "s": round(time.time() - t, 2)}
+        run.manifest["augment"] = info
+        run.write_manifest()
+        log(f"augment: {info}")
+        return {"latents": lat, "futures": fut, "town": town, "repeat": args.augment_repeat}
+
     def common(kind, cfg, info, stored_val=None, extra=None):
         if kind in ("policy", "nomad") and args.recovery_length:
             extra = {"recovery_length_m": args.recovery_length, **(extra or {})}
+        if kind == "policy" and args.augment:
+            extra = {"augment": run.manifest.get("augment"), **(extra or {})}
         return {"net": kind, "config": config_dict(cfg), "preset": preset.name, "data_hash": dm["content_hash"],
                 "town_hash": run.manifest["town_hash"], "device": dev, "store_dtype": args.store_dtype,
                 "val_loss_stored": stored_val, **info, **(extra or {})}
@@ -430,6 +468,8 @@ def main_train(args) -> int:
         b = run.budget(kind, remaining(kind))
         log(f"{kind}: budget {b:.0f}s")
         fut = recovery_labels(cfg.horizon)
+        if kind == "policy" and args.augment:
+            fut = {**fut, "extra_train": perturbed(cfg)}
         res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_for(kind),
                                   budget_s=b, steps=steps_for(kind), log_path=run.log_path, progress=args.progress,
                                   log=log, seed=args.seed, cache=cache, **fut)

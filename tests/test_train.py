@@ -205,9 +205,21 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
                              progress=False, freeze_context=True, futures_train=fut,
                              extra_train={**extra, "repeat": 3})
     assert r4.info["extra_windows"] == 6 and r4.info["windows"] == idx.size + 18
-    with pytest.raises(ValueError, match="freeze_context"):
+    with pytest.raises(ValueError, match="'latents'"):
         tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
                             progress=False, futures_train=fut, extra_train=extra)
+    # the full trainer takes the windows' context latents: C rows each, the index at the last
+    c = cfg.context_frames
+    lat_extra = {**extra, "latents": rng.normal(size=(6, c) + ls).astype(np.float32)}
+    del lat_extra["features"]
+    data, widx = tr._append_windows(tr.window_data(lat, train.poses, idx), idx, train, lat_extra, None, fut)
+    assert widx.size == idx.size + 6 and np.all(widx[idx.size:] == len(train) + c * np.arange(6) + c - 1)
+    ctx = np.asarray(ds._gather_context(data["obs"], widx[idx.size:], c))
+    np.testing.assert_array_equal(ctx, lat_extra["latents"])
+    np.testing.assert_array_equal(np.asarray(data["futures"])[widx[idx.size:]], extra["futures"])
+    r5 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=2, progress=False,
+                             futures_train=fut, extra_train=lat_extra)
+    assert r5.info["extra_windows"] == 6
 
 
 def test_world_model_trainer_few_steps(synth):
@@ -319,3 +331,30 @@ def test_preflight_refuses_paper_outputs_unless_they_stay(tmp_path):
         device_train.preflight_sizes(get_preset("paper"), stages, device_train.parse(base), 5)
     sizes = device_train.preflight_sizes(get_preset("paper"), stages, device_train.parse(base + ["--outputs-stay"]), 5)
     assert sizes["world_model.msgpack"] > 16 * 2 ** 20
+
+
+def test_perturbed_views_are_rendered_at_their_poses():
+    """augment renders each window's views at its own poses: the latents are the VAE's of
+    `render_pose` frame by frame, and the features the context encoder's of those latents."""
+    from vanderer_jax import policy
+    from vanderer_jax.env import make_env, towns
+    from vanderer_jax.nets import vae as vae_net
+    from vanderer_jax.train import augment
+
+    cfg, vcfg = TINY.policy, TINY.vae
+    env = make_env(("town01", "town02"), TINY.env)
+    vae = vae_net.init_vae(jax.random.PRNGKey(1), vcfg)
+    pol = policy.init_policy(jax.random.PRNGKey(2), cfg, vcfg.latent_shape)
+    c = cfg.context_frames
+    p0 = [np.asarray(towns.get_town(t).start_poses(0)[0], np.float32) for t in ("town01", "town02")]
+    poses = np.stack([np.stack([p + np.float32([k, 0.3 * k, 0.05 * k]) for k in range(c)]) for p in p0 + p0[:1]])
+    town = np.array([0, 1, 0])
+    lat = augment.perturbed_latents(env, vae, vcfg, cfg, town, poses, chunk=2)
+    assert lat.shape == (3, c) + vcfg.latent_shape
+    for w in (0, 1):
+        frames = jnp.stack([env.render_pose(int(town[w]), jnp.asarray(q)) for q in poses[w]])
+        np.testing.assert_allclose(lat[w], np.asarray(vae_net.vae_encode(vae, vcfg, frames)), rtol=1e-4, atol=1e-4)
+    feat = augment.perturbed_features(env, vae, vcfg, pol, cfg, town, poses, chunk=2)
+    np.testing.assert_allclose(feat, np.asarray(policy.encode_context(pol, cfg, jnp.asarray(lat))), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="context_poses"):
+        augment.perturbed_latents(env, vae, vcfg, cfg, town, poses[:, :2])

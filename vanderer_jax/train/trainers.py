@@ -582,15 +582,19 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     windows of `train` (of one `town` for a fine-tune, starting from `init`); `futures_*`
     (N, H+1, 3): per-frame label windows (`data.recovery.recovery_futures`) in place of the
     driven poses. `freeze_context`: keep `init`'s context encoder and train the denoiser alone,
-    on encodings computed once (`_train_denoiser`). `extra_train` (with `freeze_context`): more
-    training windows that are no frames of `train`, {"features": (n, D) their contexts encoded by
-    `init`'s encoder, "futures": (n, H+1, 3) their label windows, "town": (n,) indices into
-    `train.town_names`, optional "repeat": how many times as often each is drawn} (the perturbed
-    windows of `augment.perturbed_features`). Returns a StageResult."""
+    on encodings computed once (`_train_denoiser`). `extra_train`: more training windows that are
+    no frames of `train` (the perturbed windows of `train/augment.py`), {"latents": (n, C, ...)
+    their context latents (oldest first), or with `freeze_context` "features": (n, D) their
+    contexts encoded by `init`'s encoder; "futures": (n, H+1, 3) their label windows; "town": (n,)
+    indices into `train.town_names`; optional "repeat": how many times as often each is drawn}.
+    Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
-    if extra_train is not None and not freeze_context:
-        raise ValueError("extra_train holds encoded contexts: it needs freeze_context=True")
+    if extra_train is not None:
+        want = "features" if freeze_context else "latents"
+        if kind != "policy" or want not in extra_train:
+            raise ValueError(f"extra_train for {'a frozen context' if freeze_context else 'a full'} "
+                             f"policy trainer holds {want!r} (kind 'policy'), got {sorted(extra_train)} for {kind!r}")
     tc = tc or DEFAULTS[kind]
     if init is not None and tc is DEFAULTS[kind]:
         tc = dataclasses.replace(tc, lr=tc.lr * FINETUNE_LR_FRAC)
@@ -605,11 +609,14 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     else:
         params, lf, sf = nomad_task(cfg, key, tc, init=init)
     data, vdata, idx = _window_splits(train, val, obs_train, obs_val, cfg, town, futures_train, futures_val)
+    if extra_train is not None:
+        data, idx = _append_windows(data, idx, train, extra_train, town, futures_train)
     name = kind if town is None else f"{kind}_{town}"
     r = fit(name, params, lf, sf, data, tc, steps=steps, budget_s=budget_s, deadline=deadline,
             val_data=vdata, ckpt_path=ckpt_path, log_path=log_path, progress=progress, log=log,
             cache=cache, cache_key=(kind, cfg, tuple(latent_shape or ())), resume=resume)
     info = {**r.summary(), "windows": int(idx.size), "town": town, "finetune": init is not None,
+            "extra_windows": int(np.unique(idx[idx >= len(train)]).size),
             "epochs": _epochs(r.steps_this_run, tc.batch_size, idx.size), "train_config": dataclasses.asdict(tc)}
     return StageResult(r.params, cfg, info, r.evaluate)
 
@@ -644,18 +651,27 @@ def _fingerprint(tree) -> str:
 
 
 def _append_windows(data: dict, idx: np.ndarray, train, extra: dict, town: str | None, futures_train):
-    """The window data with `extra`'s windows (of `town`, or all) appended after the frames."""
+    """The window data with `extra`'s windows (of `town`, or all) appended after the frames: one
+    row per window for encoded contexts ("features"), its C context rows for "latents" (the window
+    index points at the last); the label windows sit at the index rows."""
     if futures_train is None:
         raise ValueError("extra_train windows come with their own labels: pass futures_train too")
-    keep = np.arange(len(extra["features"]))
+    rows = np.asarray(extra["features"] if "features" in extra else extra["latents"], np.float32)
+    m = len(rows)
+    c = 1 if "features" in extra else rows.shape[1]
+    if "latents" in extra:
+        rows = rows.reshape((m * c,) + rows.shape[2:])
+    keep = np.arange(m)
     if town is not None:
         keep = keep[np.asarray(extra["town"])[keep] == train.town_names.index(town)]
     n = len(train)
-    obs = np.concatenate([np.asarray(data["obs"]), np.asarray(extra["features"], np.float32)])
-    fut = np.concatenate([np.asarray(futures_train, np.float32), np.asarray(extra["futures"], np.float32)])
-    poses = np.concatenate([np.asarray(data["poses"]), np.asarray(extra["futures"], np.float32)[:, 0]])
+    efut = np.repeat(np.asarray(extra["futures"], np.float32), c, axis=0)  # read at the index rows only
+    obs = np.concatenate([np.asarray(data["obs"]), rows])
+    fut = np.concatenate([np.asarray(futures_train, np.float32), efut])
+    poses = np.concatenate([np.asarray(data["poses"]), efut[:, 0]])
     # "repeat": each extra window is drawn that many times as often as a frame's window
-    idx = np.concatenate([idx, np.tile(n + keep, int(extra.get("repeat", 1)))]).astype(np.int32)
+    at = n + c * keep + (c - 1)
+    idx = np.concatenate([idx, np.tile(at, int(extra.get("repeat", 1)))]).astype(np.int32)
     return window_data(obs, poses, idx, futures=fut), idx
 
 
