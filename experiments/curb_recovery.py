@@ -18,7 +18,7 @@ A policy that recovers plans back towards the centre from the curb (negative cha
 into the curb); one that keeps pressing plans right (positive change). `--weights` compares
 folders (repeatable).
 
-    python experiments/curb_recovery.py --states-per-town 20 --samples 16
+    python experiments/curb_recovery.py --states-per-town 20 --samples 16 --nomad
     python experiments/curb_recovery.py --weights vanderer_jax/weights --weights data/policy_new --tag new
 """
 
@@ -130,8 +130,28 @@ def build(cfg, env):
     return jax.jit(sample, static_argnums=(4,))
 
 
-def measure(args, weights_dir, town_names, points, env, base):
-    """Rows per (town, state, placement, yaw) for one weights folder."""
+def build_nomad(cfg, env):
+    """The NoMaD baseline's plans (its own DDPM sampler on raw frames, goal masked)."""
+    import jax
+
+    from vanderer_jax import guidance, policy
+
+    nc = cfg.nomad
+
+    def sample(params, town_index, poses, key, n):
+        frames = jax.vmap(lambda p: env.render_pose(town_index, p))(poses)
+        c_n = policy.encode_context_nomad(params.nomad, nc, frames[-nc.context_frames:])
+        k1, k2 = jax.random.split(key)
+        xn = jax.random.normal(k1, (n, nc.horizon * 2))
+        chain = jax.random.normal(k2, (nc.num_diffusion_steps, n, nc.horizon, 2))
+        return guidance.nomad_noise_to_waypoints(params, cfg, c_n, xn, chain)
+
+    return jax.jit(sample, static_argnums=(4,))
+
+
+def measure(args, weights_dir, town_names, points, env, base, strategy: str = "random"):
+    """Rows per (town, state, placement, yaw) for one weights folder's policy (strategy "random":
+    our DP, NoMaD*'s sampler; "nomad": the NoMaD baseline)."""
     import jax
 
     from vanderer_jax import pretrained
@@ -139,8 +159,9 @@ def measure(args, weights_dir, town_names, points, env, base):
 
     fn, rows = None, []
     for ti, town in enumerate(town_names):
-        params, cfg, _ = pretrained.load_params(base, "random", town=town, weights_dir=weights_dir)
-        fn = fn or build(cfg, env)
+        params, cfg, _ = pretrained.load_params(base.replace(guidance={"strategy": strategy}), strategy,
+                                                town=town, weights_dir=weights_dir)
+        fn = fn or (build(cfg, env) if strategy == "random" else build_nomad(cfg, env))
         width = float(towns.get_town(town).lane_width)
         for si, pt in enumerate(points[town]):
             for place in PLACEMENTS:
@@ -197,6 +218,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", action="append", default=[], metavar="DIR",
                    help="weights folder (repeatable; default: the shipped ones)")
+    p.add_argument("--nomad", action="store_true", help="also the NoMaD baseline of the first weights folder")
     p.add_argument("--tag", default="")
     p.add_argument("--out", default=os.path.join(HERE, "results", "curb_recovery"))
     args = p.parse_args(argv)
@@ -228,6 +250,11 @@ def main(argv=None):
     for w in weights:
         rows = measure(args, w, town_names, points, env, base)
         name = w or "shipped (vanderer_jax/weights)"
+        lines += [f"## {name}", ""] + table(rows) + [""]
+        result["policies"][name] = [compact(r) for r in rows]
+    if args.nomad:
+        rows = measure(args, weights[0], town_names, points, env, base, strategy="nomad")
+        name = f"NoMaD ({weights[0] or 'vanderer_jax/weights'}, DDPM)"
         lines += [f"## {name}", ""] + table(rows) + [""]
         result["policies"][name] = [compact(r) for r in rows]
     result["seconds"] = time.time() - t0
