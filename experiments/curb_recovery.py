@@ -241,7 +241,8 @@ def main(argv=None):
     weights = args.weights or [None]
     lines = [f"# Does the policy steer off the right-hand curb? ({args.preset} preset)", "",
              f"`python experiments/curb_recovery.py --states-per-town {args.states_per_town} --samples {args.samples}"
-             + "".join(f" --weights {w}" for w in args.weights) + "`: "
+             + "".join(f" --weights {w}" for w in args.weights) + (" --nomad" if args.nomad else "")
+             + (f" --tag {args.tag}" if args.tag else "") + "`: "
              f"{sum(len(v) for v in points.values())} straight open-road states of rightmost lanes "
              f"({', '.join(f'{t} {len(v)}' for t, v in points.items())}), {args.samples} DDIM plans each, "
              "the context views rendered 4.5 m apart behind the car with its offset and yaw. Offsets: + = right "
