@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     p.add_argument("--augment", type=int, default=0, metavar="N",
                    help="policy, with --freeze-context and --recovery-length: N more windows rendered at "
                         "perturbed poses (turned up to --augment-yaw-deg off the lane, shifted up to the "
-                        "curb; train/augment.py), labelled with the way back; suffix _augN")
+                        "curb; train/augment.py), labelled with the way back; suffix _augNxR (R: --augment-repeat)")
     p.add_argument("--augment-repeat", type=int, default=1,
                    help="each perturbed window is drawn this many times as often as a frame's window")
     p.add_argument("--augment-yaw-deg", type=float, default=30.0)
@@ -174,7 +174,8 @@ def _perturbed_windows(args, preset, train, init, man, vcfg, log) -> dict:
     from vanderer_jax.train import augment
     from vanderer_jax.train import trainers as tr
 
-    path = os.path.join(args.data, f"augment_{str(man.get('sha256'))[:12]}_{args.augment}_"
+    # keyed by the encoder, the train split and the perturbation's arguments
+    path = os.path.join(args.data, f"augment_{str(man.get('sha256'))[:12]}_{len(train)}_{args.augment}_"
                                    f"{args.augment_yaw_deg:g}_{args.augment_offset_m:g}_s{args.seed}.npz")
     if os.path.exists(path):
         with np.load(path) as z:

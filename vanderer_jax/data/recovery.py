@@ -144,7 +144,7 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
 
     poses = np.asarray(poses, np.float64)
     index = np.asarray(index)
-    fut_all, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m)
+    _, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m)
     ok = np.zeros(len(poses), bool)
     normal = np.zeros((len(poses), 2))
     offset = np.zeros(len(poses))
