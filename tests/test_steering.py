@@ -1,10 +1,11 @@
 """The mechanism of guidance: a score on the candidate plans moves the EXECUTED plan.
 
 With the shipped cpu weights at a T-junction approach in town01 (exits: straight and left), a
-synthetic score that rewards the final waypoint's lateral offset to the left must make the
-VANDERER step execute a left plan for >= 90 % of keys, where the unguided policy (NoMaD*) goes
-left for <= 60 %. The literal DDPM sampler, whose chain noise decides the mode, must not steer
-(that is the fault this test guards against: CEM refits x_T, then a fresh chain ignores it).
+synthetic score that rewards the final waypoint's lateral offset towards the exit the unguided
+policy (NoMaD*) takes less often (it takes it for 10-50 % of keys: a real choice) must make the
+VANDERER step execute that exit for >= 90 % of keys. The literal DDPM sampler, whose chain noise
+decides the mode, must not steer (that is the fault this test guards against: CEM refits x_T,
+then a fresh chain ignores it).
 """
 
 import os
@@ -36,11 +37,11 @@ def setup():
     return params, cfg, frames
 
 
-def _final_lateral(params, cfg, frames, strategy, sampler):
+def _final_lateral(params, cfg, frames, strategy, sampler, toward=1.0):
     cfg = cfg.replace(policy={"sampler": sampler}, guidance={"strategy": strategy})
 
-    def score(waypoints):  # the synthetic objective: go left
-        return waypoints[:, -1, 1]
+    def score(waypoints):  # the synthetic objective: go left (toward = 1) or right (-1)
+        return toward * waypoints[:, -1, 1]
 
     step = guidance.make_guided_step(cfg, score_fn=score)
     many = jax.jit(jax.vmap(step, in_axes=(None, None, None, 0)))
@@ -53,17 +54,26 @@ def test_the_score_moves_the_executed_plan(setup):
     params, cfg, frames = setup
     assert cfg.policy.sampler == "ddim"
     prior, _ = _final_lateral(params, cfg, frames, "random", "ddim")
-    steered, guided = _final_lateral(params, cfg, frames, "vanderer", "ddim")
-    p_prior, p_steered = np.mean(prior > LEFT_M), np.mean(steered > LEFT_M)
-    assert 0.1 <= p_prior <= 0.6, p_prior  # a real choice: the policy goes either way
+    toward, takes = _minority(prior)
+    steered, guided = _final_lateral(params, cfg, frames, "vanderer", "ddim", toward)
+    p_prior, p_steered = np.mean(takes(prior)), np.mean(takes(steered))
+    assert 0.1 <= p_prior <= 0.5, p_prior  # a real choice: the policy goes either way
     assert guided.all()  # the variance gate let guidance act
-    assert p_steered >= 0.9, (p_prior, p_steered)
+    assert p_steered >= 0.9, (toward, p_prior, p_steered)
+
+
+def _minority(final_lateral):
+    """The direction of the exit the plans take less often, and its test on final offsets."""
+    if np.mean(final_lateral > LEFT_M) <= 0.5:
+        return 1.0, lambda y: y > LEFT_M  # left
+    return -1.0, lambda y: y <= LEFT_M  # straight on
 
 
 def test_the_literal_ddpm_sampler_does_not_steer(setup):
     """The control: the same CEM over x_T, with the chain noise deciding the mode."""
     params, cfg, frames = setup
     prior, _ = _final_lateral(params, cfg, frames, "random", "ddpm")
-    steered, _ = _final_lateral(params, cfg, frames, "vanderer", "ddpm")
-    assert np.mean(steered > LEFT_M) < 0.9
-    assert abs(np.mean(steered > LEFT_M) - np.mean(prior > LEFT_M)) < 0.25
+    toward, takes = _minority(prior)
+    steered, _ = _final_lateral(params, cfg, frames, "vanderer", "ddpm", toward)
+    assert np.mean(takes(steered)) < 0.9
+    assert abs(np.mean(takes(steered)) - np.mean(takes(prior))) < 0.25

@@ -49,7 +49,8 @@ def test_shipped_weights_load_with_their_configs():
     params, cfg, manifests = pretrained.load_params(CPU, strategy, town="town01")
     assert cfg.vae.scale_factor == pytest.approx(manifests["vae"]["scale_factor"])
     assert params.policy is not None
-    assert manifests["policy"].get("town") == "town01"  # the per-town fine-tune, not the base
+    # the per-town fine-tune where one ships, else the base model
+    assert manifests["policy"].get("town") == ("town01" if "policy_town01" in SHIPPED else None)
     if strategy == "vanderer":
         assert params.world_model is not None
 
