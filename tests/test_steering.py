@@ -3,9 +3,11 @@
 With the shipped cpu weights at a T-junction approach in town01 (exits: straight and left), a
 synthetic score that rewards the final waypoint's lateral offset towards the exit the unguided
 policy (NoMaD*) takes less often (it takes it for 10-50 % of keys: a real choice) must make the
-VANDERER step execute that exit for >= 90 % of keys. The literal DDPM sampler, whose chain noise
-decides the mode, must not steer (that is the fault this test guards against: CEM refits x_T,
-then a fresh chain ignores it).
+VANDERER step execute that exit for >= 85 % of keys, at least 40 points more than the policy
+alone (measured: 0.31 -> 0.91 toward the straight exit; one CEM iteration 0.75). The literal DDPM
+sampler, whose chain noise decides the mode, must not steer: it moves the share by less than 25
+points (measured 0.38 -> 0.50; that is the fault this test guards against: CEM refits x_T, then
+a fresh chain ignores it).
 """
 
 import os
@@ -59,7 +61,7 @@ def test_the_score_moves_the_executed_plan(setup):
     p_prior, p_steered = np.mean(takes(prior)), np.mean(takes(steered))
     assert 0.1 <= p_prior <= 0.5, p_prior  # a real choice: the policy goes either way
     assert guided.all()  # the variance gate let guidance act
-    assert p_steered >= 0.9, (toward, p_prior, p_steered)
+    assert p_steered >= 0.85 and p_steered - p_prior >= 0.4, (toward, p_prior, p_steered)
 
 
 def _minority(final_lateral):
@@ -75,5 +77,5 @@ def test_the_literal_ddpm_sampler_does_not_steer(setup):
     prior, _ = _final_lateral(params, cfg, frames, "random", "ddpm")
     toward, takes = _minority(prior)
     steered, _ = _final_lateral(params, cfg, frames, "vanderer", "ddpm", toward)
-    assert np.mean(takes(steered)) < 0.9
+    assert np.mean(takes(steered)) < 0.85
     assert abs(np.mean(takes(steered)) - np.mean(takes(prior))) < 0.25

@@ -463,7 +463,7 @@ def _cpu() -> Preset:
         # small enough to train in ~25 min on the CPU; the shipped one was trained on an H100
         world_model=WorldModelConfig(width=128, depth=4, heads=4, sample_steps=3, unroll=True),
         # The paper's L = 2 CEM iterations: at tests/test_steering.py's junction state one
-        # iteration moved the executed plan to the rewarded side for 84 % of keys, two for 100 %;
+        # iteration moved the executed plan to the rewarded exit for 75 % of keys, two for 91 %;
         # on the junction benchmark (experiments/junction_bench.py) the geometric oracle took an
         # unseen exit 0.73 of the time with one, 0.86 with two, VANDERER 0.60 -> 0.67 (paired)
         guidance=GuidanceConfig(num_candidates=16, top_r=4, cem_iters=2, rollout_stride=4,
