@@ -10,7 +10,13 @@ METHODS = [("nomad", None), ("rnd", None), ("random", None), ("vanderer", None)]
 if __name__ == "__main__":
     p = parser(__doc__)
     p.set_defaults(towns="town01,town03,town05", seeds="0")
+    p.add_argument("--methods", default=",".join(m for m, _ in METHODS),
+                   help="the columns, among " + ", ".join(m for m, _ in METHODS))
     args = p.parse_args()
+    unknown = sorted(set(args.methods.split(",")) - {m for m, _ in METHODS})
+    if unknown:
+        raise SystemExit(f"--methods: unknown {unknown}; choose from {[m for m, _ in METHODS]}")
+    METHODS = [(m, c) for m, c in METHODS if m in args.methods.split(",")]
     res = sweep(args, METHODS)
     import cv2
 
