@@ -197,14 +197,13 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
     r2 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=4,
                              progress=False, freeze_context=True, futures_train=fut, extra_train=extra)
     assert r2.info["extra_windows"] == 6 and r2.info["windows"] == idx.size + 6
-    r3 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
-                             progress=False, freeze_context=True, futures_train=fut, extra_train=extra,
-                             town="town02")
-    assert r3.info["extra_windows"] == 3
-    r4 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
-                             progress=False, freeze_context=True, futures_train=fut,
-                             extra_train={**extra, "repeat": 3})
-    assert r4.info["extra_windows"] == 6 and r4.info["windows"] == idx.size + 18
+    # a town's fine-tune takes that town's windows only; "repeat" draws each R times as often
+    # (both trainers append them with `_append_windows`)
+    base = tr.window_data(feat, train.poses, idx)
+    _, w3 = tr._append_windows(base, idx, train, extra, "town02", fut)
+    assert w3.size == idx.size + 3 and np.all(w3[idx.size:] == len(train) + np.arange(3, 6))
+    _, w4 = tr._append_windows(base, idx, train, {**extra, "repeat": 3}, None, fut)
+    assert w4.size == idx.size + 18 and np.array_equal(w4[idx.size:], np.tile(len(train) + np.arange(6), 3))
     with pytest.raises(ValueError, match="'latents'"):
         tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
                             progress=False, futures_train=fut, extra_train=extra)
