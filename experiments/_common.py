@@ -270,6 +270,19 @@ def fmt(ms, digits=0):
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def write_report(stem: str, text: str, payload: dict) -> None:
+    """`stem`.md (the table) and `stem`.json (the raw numbers) of an experiment; prints both paths."""
+    import json
+
+    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
+    with open(stem + ".md", "w") as f:
+        f.write(text)
+    with open(stem + ".json", "w") as f:
+        json.dump(payload, f, indent=1)
+    print(text)
+    print(f"wrote {stem}.md and {stem}.json")
+
+
 def write_text(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as f:

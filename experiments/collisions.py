@@ -29,7 +29,6 @@ share of all simulation steps that ended in collision, the env's `contact_percen
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -42,6 +41,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import _junctions as J  # noqa: E402
+from _common import write_report  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DURATION_BINS = ((0, 1, "< 1 call"), (1, 5, "1-5 calls"), (5, 20, "5-20 calls"), (20, math.inf, ">= 20 calls"))
@@ -279,15 +279,9 @@ def main(argv=None):
             # the env's own count: every onset it recorded is classified here
             assert len(r) == int(metrics["collisions"][i]), (len(r), metrics["collisions"][i])
     info = {"seconds": time.time() - t0}
-    stem = f"{args.out}_{args.method}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
-    os.makedirs(os.path.dirname(stem) or ".", exist_ok=True)
-    text = markdown(rows, per_run, args, info)
-    with open(stem + ".md", "w") as fh:
-        fh.write(text)
-    with open(stem + ".json", "w") as fh:
-        json.dump({"args": vars(args), "info": info, "runs": per_run, "onsets": rows}, fh, indent=1)
-    print(text)
-    print(f"wrote {stem}.md and {stem}.json")
+    write_report(f"{args.out}_{args.method}_{args.preset}" + (f"_{args.tag}" if args.tag else ""),
+                 markdown(rows, per_run, args, info),
+                 {"args": vars(args), "info": info, "runs": per_run, "onsets": rows})
 
 
 if __name__ == "__main__":

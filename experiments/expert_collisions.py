@@ -13,7 +13,6 @@ onset / calls. With `--lateral-noise` the route is shifted sideways as in the tr
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -86,6 +85,7 @@ def main(argv=None):
     from vanderer_jax.env import make_env, towns
 
     sys.path.insert(0, HERE)
+    from _common import write_report
     from collisions import parse_override
 
     cfg = get_preset(args.preset)
@@ -125,14 +125,8 @@ def main(argv=None):
     lines.append(f"| all | {sum(r['cars'] for r in rows)} | {total} | {100.0 * hits / max(total, 1):.2f} | "
                  f"{np.mean([r['contact_percent'] for r in rows]):.2f} | {sum(r['cars_with_an_onset'] for r in rows)} |")
     text = "\n".join(lines) + "\n"
-    stem = f"{args.out}_{args.preset}" + (f"_{args.tag}" if args.tag else "")
-    os.makedirs(os.path.dirname(stem), exist_ok=True)
-    with open(stem + ".md", "w") as f:
-        f.write(text)
-    with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "info": info, "towns": rows}, f, indent=1)
-    print(text)
-    print(f"wrote {stem}.md and {stem}.json")
+    write_report(f"{args.out}_{args.preset}" + (f"_{args.tag}" if args.tag else ""), text,
+                 {"args": vars(args), "info": info, "towns": rows})
 
 
 if __name__ == "__main__":

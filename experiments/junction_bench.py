@@ -33,6 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import _junctions as J  # noqa: E402
+from _common import write_report  # noqa: E402
 from vanderer_jax import strategies  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -348,12 +349,7 @@ def report(args):
               "the candidate with the highest score (info.novelty) does. s / trial: median, one CPU core.", ""]
     text = "\n".join(lines)
     stem = os.path.join(os.path.dirname(args.out_dir), f"junction_bench_{args.preset}{args.tag}")
-    with open(stem + ".md", "w") as f:
-        f.write(text)
-    with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "chance": chance, "summary": summ}, f, indent=1)
-    print(text)
-    print(f"wrote {stem}.md and {stem}.json")
+    write_report(stem, text, {"args": vars(args), "chance": chance, "summary": summ})
 
 
 def main(argv=None):

@@ -60,7 +60,7 @@ def test_runs_go_stale_only_on_fields_their_strategy_reads():
 
 
 def test_a_step_composed_from_the_blocks_runs_and_chooses_by_its_score():
-    """The README's "Adding a strategy" example: best-of-N with a scorer of one line executes the
+    """docs/methods.md's "Adding a strategy" example: best-of-N with a scorer of one line executes the
     candidate with the farthest end point, and every registered step resolves."""
     def end_distance(params, cfg, prep, memory, env=None, env_state=None, cost=None):
         return (lambda waypoints, key: jnp.linalg.norm(waypoints[:, -1], axis=-1)), memory
