@@ -78,6 +78,12 @@ def parse(argv=None):
     p.add_argument("--chunk-calls", type=int, default=50)
     p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
                    help="noise injection while collecting: std (m) of the expert's sideways route shift")
+    p.add_argument("--lateral-noise-fade", type=float, default=0.0, metavar="M",
+                   help="with --lateral-noise: the shift fades to 0 over M metres before every junction / corner "
+                        "disc and is 0 inside it (ExpertConfig.lateral_noise_fade_m; 0: noise everywhere)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="policy: start from DIR/policy.msgpack (e.g. vanderer_jax/weights) at half the peak "
+                        "learning rate instead of from a fresh init")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
     p.add_argument("--share", action="append", default=[], metavar="STAGE=W",
@@ -117,12 +123,29 @@ def parse(argv=None):
     args = p.parse_args(argv)
     if args.augment and not args.recovery_length:
         p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
+    if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
+        p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
+    if args.init_from and not os.path.exists(os.path.join(args.init_from, "policy.msgpack")):
+        p.error(f"--init-from: no policy.msgpack in {args.init_from}")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
         p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
     return args
 
 
 # ----------------------------------------------------------------------------- helpers
+
+WARM_START_LR_FRAC = 0.5  # --init-from: half the net's peak rate (scripts/cpu_train.py's)
+
+
+def warm_start_policy(preset, weights_dir):
+    """(float32 params, manifest) of `weights_dir/policy.msgpack`, to train on from."""
+    from vanderer_jax import pretrained
+    from vanderer_jax import weights as W
+    from vanderer_jax.train import trainers as tr
+
+    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy,
+                                 weights_dir=weights_dir)
+    return tr.cast_floats(params, "float32"), man
 
 
 class Run:
@@ -303,7 +326,8 @@ def main_train(args) -> int:
     # one folder per collection setting: a rerun on a warm machine resumes its own collection
     data_dir = args.data or os.path.join(
         args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}"
-                   f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}")
+                   f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}"
+                   f"{f'_f{args.lateral_noise_fade:g}' if args.lateral_noise_fade else ''}")
     if "collect" in plan:
         t = time.time()
         b = run.budget("collect", remaining("collect"))
@@ -313,7 +337,8 @@ def main_train(args) -> int:
         m = col.collect(data_dir, towns, args.frames, env_cfg, batch=args.batch, calls=args.calls,
                         seed=args.seed, chunk_calls=args.chunk_calls, compress=False, deadline=t + b,
                         progress=args.progress, log=log,
-                        ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
+                        ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
+                                                 lateral_noise_fade_m=args.lateral_noise_fade))
         dt = time.time() - t
         run.manifest["stages"]["collect"] = {"s": round(dt, 2), "frames": m["frames"], "drives": m["drives"],
                                              "per_town": m.get("per_town"), "last_run": m.get("last_run"),
@@ -393,6 +418,8 @@ def main_train(args) -> int:
             extra = {"recovery_length_m": args.recovery_length, **(extra or {})}
         if kind == "policy" and args.augment:
             extra = {"augment": run.manifest.get("augment"), **(extra or {})}
+        if kind == "policy" and args.init_from:
+            extra = {"init_from": run.manifest.get("init_from"), **(extra or {})}
         return {"net": kind, "config": config_dict(cfg), "preset": preset.name, "data_hash": dm["content_hash"],
                 "town_hash": run.manifest["town_hash"], "device": dev, "store_dtype": args.store_dtype,
                 "val_loss_stored": stored_val, **info, **(extra or {})}
@@ -470,7 +497,14 @@ def main_train(args) -> int:
         fut = recovery_labels(cfg.horizon)
         if kind == "policy" and args.augment:
             fut = {**fut, "extra_train": perturbed(cfg)}
-        res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_for(kind),
+        init, tc_k = None, tc_for(kind)
+        if kind == "policy" and args.init_from:
+            init, init_man = warm_start_policy(preset, args.init_from)
+            tc_k = dataclasses.replace(tc_k, lr=tc_k.lr * WARM_START_LR_FRAC)
+            run.manifest["init_from"] = {"dir": args.init_from, "sha256": init_man.get("sha256")}
+            log(f"policy: from {args.init_from}/policy.msgpack (sha {str(init_man.get('sha256'))[:16]}), "
+                f"peak lr {tc_k.lr:g}")
+        res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_k, init=init,
                                   budget_s=b, steps=steps_for(kind), log_path=run.log_path, progress=args.progress,
                                   log=log, seed=args.seed, cache=cache, **fut)
         base_stored = tr.params_as_stored(res.params, args.store_dtype)

@@ -170,6 +170,33 @@ def test_lateral_noise_is_a_clipped_ou_process_starting_on_the_centre():
     np.testing.assert_allclose(expert.shift_sideways(line, np.ones(21)), line + [0.0, -1.0], atol=1e-12)
 
 
+def test_lateral_noise_fades_to_the_lane_centre_at_nodes():
+    """With `lateral_noise_fade_m` the noisy route meets the clean one inside every node's disc
+    (radius + 2 m) and leaves it only on the open road; without it, it is off there too."""
+    town = towns.get_town("town03")
+    g = planner.RoadGraph.from_town(town)
+    pose = town.start_poses(5, 1)[0]
+    nodes, radius = np.asarray(town.nodes), np.asarray(town.node_radius)
+    noisy = expert.ExpertConfig(lateral_noise_m=0.4, lateral_noise_length_m=15.0)
+    faded = dataclasses.replace(noisy, lateral_noise_fade_m=10.0)
+    clean = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), expert.ExpertConfig())
+    clean = planner.resample_polyline(clean, 0.05)  # nearest vertex ~ nearest point
+    dev = {}
+    for name, ec in (("noisy", noisy), ("faded", faded)):
+        poly = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), ec)
+        gap = (np.linalg.norm(poly[:, None] - nodes[None], axis=-1) - radius[None] - 2.0).min(axis=1)
+        off = np.min(np.linalg.norm(poly[:, None] - clean[None], axis=-1), axis=1)
+        dev[name] = (off[gap < 0], off[gap > 10.0])
+    assert len(dev["faded"][0]) > 50 and len(dev["faded"][1]) > 200  # the route crosses discs
+    assert dev["faded"][0].max() < 0.05  # on the clean route in every disc
+    assert np.median(dev["faded"][1]) > 0.1  # still noisy on the open road
+    assert dev["noisy"][0].max() > 0.2  # the test sees the noise in discs when it is there
+    assert expert.node_fade(np.array([[0.0, 0.0], [0.0, 7.0], [0.0, 20.0]]), [[0.0, 0.0]], [3.0], 10.0) \
+        == pytest.approx([0.0, 0.2, 1.0])
+    with pytest.raises(ValueError, match="lateral_noise_fade_m"):
+        expert.ExpertConfig(lateral_noise_fade_m=-1.0)
+
+
 def test_noise_injected_expert_drives_off_the_centre_and_back():
     """The clean expert sits on the lane centres; with lateral noise the car holds off-centre
     offsets of about the noise's size, stays within its bound (+ tracking slack) and collides

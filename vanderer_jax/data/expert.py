@@ -55,6 +55,13 @@ class ExpertConfig:
     lateral_noise_m: float = 0.0
     lateral_noise_length_m: float = 30.0
     lateral_noise_max_m: float = 0.6
+    # > 0: the offset fades to 0 over this many metres before every road-graph node's disc (its
+    # radius + 2 m) and stays 0 inside it, so the drives cross junctions and corners on the lane
+    # centre. Inside a junction no lane centre applies, so `data.recovery` cannot relabel those
+    # windows: with the noise there, their labels are the noisy arcs themselves, and a policy
+    # trained on them plans turns up to `lateral_noise_max_m` closer to the corner curbs.
+    # 0 = noise everywhere.
+    lateral_noise_fade_m: float = 0.0
 
     def __post_init__(self):
         for n in ("horizon", "waypoint_spacing", "resolution", "min_route", "max_route",
@@ -71,6 +78,8 @@ class ExpertConfig:
             raise ValueError("ExpertConfig: lateral_noise_m and lateral_noise_max_m must be >= 0 and "
                              f"lateral_noise_length_m > 0, got {self.lateral_noise_m}, {self.lateral_noise_max_m}, "
                              f"{self.lateral_noise_length_m}")
+        if not self.lateral_noise_fade_m >= 0:
+            raise ValueError(f"ExpertConfig.lateral_noise_fade_m must be >= 0, got {self.lateral_noise_fade_m!r}")
 
     @property
     def index_step(self) -> int:
@@ -125,8 +134,25 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
         raise ValueError("plan_route: degenerate route")
     poly = planner.resample_polyline(poly, cfg.resolution)
     if cfg.lateral_noise_m > 0:
-        poly = planner.resample_polyline(shift_sideways(poly, lateral_noise(len(poly), cfg, rng)), cfg.resolution)
+        offset = lateral_noise(len(poly), cfg, rng)
+        if cfg.lateral_noise_fade_m > 0 and hasattr(town, "nodes"):
+            offset = offset * node_fade(poly, town.nodes, town.node_radius, cfg.lateral_noise_fade_m)
+        poly = planner.resample_polyline(shift_sideways(poly, offset), cfg.resolution)
     return poly.astype(np.float32)
+
+
+NODE_FADE_MARGIN_M = 2.0  # data.recovery.DISC_MARGIN_M: the disc inside which no lane is matched
+
+
+def node_fade(poly: np.ndarray, nodes, node_radius, fade_m: float) -> np.ndarray:
+    """(n,) in [0, 1] per route point: 0 within a node's radius + NODE_FADE_MARGIN_M, rising
+    linearly to 1 over the next `fade_m` metres (the distance to the nearest such disc)."""
+    nodes = np.asarray(nodes, np.float64).reshape(-1, 2)
+    if not len(nodes):
+        return np.ones(len(poly))
+    d = np.linalg.norm(np.asarray(poly, np.float64)[:, None] - nodes[None], axis=-1)
+    gap = (d - (np.asarray(node_radius, np.float64)[None] + NODE_FADE_MARGIN_M)).min(axis=1)
+    return np.clip(gap / float(fade_m), 0.0, 1.0)
 
 
 def lateral_noise(n: int, cfg: ExpertConfig, rng: np.random.Generator) -> np.ndarray:
