@@ -504,9 +504,13 @@ def main_train(args) -> int:
             run.manifest["init_from"] = {"dir": args.init_from, "sha256": init_man.get("sha256")}
             log(f"policy: from {args.init_from}/policy.msgpack (sha {str(init_man.get('sha256'))[:16]}), "
                 f"peak lr {tc_k.lr:g}")
+        # the labels and perturbed windows above are the stage's too: training gets what is left of
+        # its share, and stops at the run's deadline whatever the share says (then writes its weights)
+        b_fit = max(0.0, b - (time.time() - t))
         res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_k, init=init,
-                                  budget_s=b, steps=steps_for(kind), log_path=run.log_path, progress=args.progress,
-                                  log=log, seed=args.seed, cache=cache, **fut)
+                                  budget_s=b_fit, deadline=run.deadline - run.reserve, steps=steps_for(kind),
+                                  log_path=run.log_path, progress=args.progress, log=log, seed=args.seed,
+                                  cache=cache, **fut)
         base_stored = tr.params_as_stored(res.params, args.store_dtype)
         rec = run.write_pack(f"{kind}.msgpack", {"params": base_stored})
         run.manifest["nets"][kind] = {**common(kind, cfg, res.info, stored_val(res, base_stored)), **rec}
