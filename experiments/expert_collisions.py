@@ -7,7 +7,16 @@ goes on after a collision, so its PF is measured as the policy's is: 100 x calls
 onset / calls. With `--lateral-noise` the route is shifted sideways as in the training data
 (DART). No frame is rendered (the scan drops the camera, so XLA drops the renderer).
 
+`--plan labels`: the car is handed, at every call, not the route's waypoints but what the policy
+is trained to output there: the poses the expert itself reaches at its next H calls from the car's
+state (a look-ahead copy of the env driven by the expert, the rollout discarded; in robot frame,
+as `data.dataset` builds the labels). That is the plan of a perfect imitator of the data, tracked
+by the same PID. If it collides where the route's waypoints do not, the labels themselves lead
+into the curbs: the tracker cuts the corners of the route once while the expert drives (the
+labels are that cut path) and again while it tracks a plan made of them.
+
     python experiments/expert_collisions.py --cars 16 --calls 300
+    python experiments/expert_collisions.py --cars 16 --calls 300 --plan labels
 """
 
 from __future__ import annotations
@@ -31,6 +40,8 @@ def parse_args(argv=None):
     p.add_argument("--calls", type=int, default=300)
     p.add_argument("--lateral-noise", type=float, default=0.0, help="DART route noise std (m); 0 = lane centre")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plan", default="route", choices=("route", "labels"),
+                   help="route: the expert's waypoints; labels: its own next H call poses (the training labels)")
     p.add_argument("--override", action="append", default=[], metavar="env.FIELD=VALUE",
                    help="env config override, e.g. env.exec_waypoints=3 (repeatable)")
     p.add_argument("--tag", default="")
@@ -43,9 +54,11 @@ def parse_args(argv=None):
     return args
 
 
-def drive_fn(env, cfg, num_calls):
+def drive_fn(env, cfg, num_calls, plan: str = "route"):
     """jit: every car follows its route for `num_calls` calls; per call (route valid, collision
-    onsets, steps in contact). Collisions do not end a drive."""
+    onsets, steps in contact). Collisions do not end a drive. `plan="labels"`: the waypoints
+    handed to the env are the car's own poses after each of the next H expert calls from its
+    state (module docstring)."""
     import jax
     import jax.numpy as jnp
 
@@ -63,9 +76,23 @@ def drive_fn(env, cfg, num_calls):
             prog, wp, dev, left = jax.vmap(expert.route_waypoints, (0, 0, 0, 0, None))(
                 routes.points, routes.length, prog, pose, cfg)
             ok = (left >= need) & (dev <= cfg.max_deviation)
+            if plan == "labels":
+                wp = jax.vmap(expert._world_to_robot)(pose, label_poses(st, prog))
             st2 = step(st, wp)
             st2 = st2.replace(obs={"rgb": rgb0})  # the frame is never used: no render
             return (st2, prog), (ok, st2.info["collision_onsets"], jnp.sum(st2.info["substep_contact"], -1))
+
+        def label_poses(st, prog):
+            """(B, H, 2) world: where the expert's next H calls from `st` take the car."""
+            def ahead(carry, _):
+                s, pr = carry
+                pr, w, _, _ = jax.vmap(expert.route_waypoints, (0, 0, 0, 0, None))(
+                    routes.points, routes.length, pr, s.info["pose"], cfg)
+                s = step(s, w).replace(obs={"rgb": rgb0})
+                return (s, pr), s.info["pose"][:, :2]
+
+            _, xy = jax.lax.scan(ahead, (st, prog), None, length=cfg.horizon)
+            return jnp.swapaxes(xy, 0, 1)
 
         prog0 = jnp.zeros(st.info["pose"].shape[:1], jnp.int32)
         _, rec = jax.lax.scan(one, (st, prog0), None, length=num_calls)
@@ -102,7 +129,7 @@ def main(argv=None):
         routes = expert.plan_routes([town], [planner.RoadGraph.from_town(town)], np.zeros(args.cars, np.int32),
                                     poses0, expert.route_length_needed(args.calls, cfg.env, ecfg), rng, ecfg)
         st = expert.reset_at_batch(env, jnp.asarray(poses0), jnp.zeros(args.cars, jnp.int32))
-        ok, onsets, contact = (np.asarray(x) for x in drive_fn(env, ecfg, args.calls)(routes, st))
+        ok, onsets, contact = (np.asarray(x) for x in drive_fn(env, ecfg, args.calls, args.plan)(routes, st))
         calls = int(ok.sum())
         hit_calls = int(((onsets > 0) & ok).sum())
         rows.append({"town": town_name, "cars": args.cars, "valid_calls": calls, "onset_calls": hit_calls,
@@ -114,9 +141,11 @@ def main(argv=None):
     hits = sum(r["onset_calls"] for r in rows)
     lines = [f"# How often the expert collides ({args.preset} preset{', ' + args.tag if args.tag else ''})", "",
              f"`python experiments/expert_collisions.py --cars {args.cars} --calls {args.calls} --lateral-noise "
-             f"{args.lateral_noise}" + "".join(f" --override {o}" for o in args.override)
+             f"{args.lateral_noise} --plan {args.plan}" + "".join(f" --override {o}" for o in args.override)
              + "`: the data collector's expert (lane-centre route, next 8 waypoints every 5 m, the same env and PID)"
-             f" from {args.cars} start poses per town; a drive goes on after a collision. PF = 100 x calls with a "
+             + ("; the plan handed to the env at every call is the expert's own next 8 call poses from the car's "
+                "state (the training labels: a perfect imitator's plan)" if args.plan == "labels" else "")
+             + f" from {args.cars} start poses per town; a drive goes on after a collision. PF = 100 x calls with a "
              f"collision onset / calls on a valid route. Wall time {info['seconds']:.0f} s.", "",
              "| town | cars | calls | PF (%) | contact share (%) | cars with an onset |", "|---|---|---|---|---|---|"]
     for r in rows:

@@ -21,6 +21,13 @@ state offers (share of left exits among the exits present, etc.), and the same f
 If both samplers over the same net are biased alike, the bias is in the net (training, context or
 data), not in the sampling.
 
+**Curb clips**: the share of plans whose car footprint, placed every 0.5 m along the whole plan
+from the car with the segment's heading (collisions.plan_poses), overlaps a curb (sidewalk box):
+the plans that would drive into a curb if the car tracked them exactly. The expert's reference is
+the same test on its clean lane-centre route through each exit (8 waypoints 5 m apart from the
+car's projection, weighted by the route rule's exit shares): what the labels would be without
+route noise.
+
 `--closed-loop CALLS`: instead of one-shot samples, the car is placed at the oldest context pose
 (3 calls, ~13.5 m, behind the approach state) and the policy drives it for CALLS calls, replanning
 every call as in a run (NoMaD*: our DP with DDIM, one sample per call; NoMaD: its own sampler,
@@ -96,8 +103,62 @@ def expert_exits(state: J.ApproachState, n: int, seed: int) -> np.ndarray:
     return counts / max(counts.sum(), 1.0)
 
 
+def curb_boxes(town_name: str) -> np.ndarray:
+    """(B, 7) float32: the town's curb (sidewalk) collision boxes."""
+    from vanderer_jax.env import towns
+
+    town = towns.get_town(town_name)
+    boxes = np.asarray(town.collision_boxes, np.float32)
+    kind = np.asarray(town.box_kind)[np.asarray(town.collision_source)]
+    return boxes[kind == towns.KIND_SIDEWALK]
+
+
+def plan_clips(pose, plans, boxes, gaps_fn, car_half) -> np.ndarray:
+    """(n,) bool: plan k's footprint (robot-frame waypoints (n, H, 2) from `pose`) overlaps a box."""
+    from collisions import plan_poses
+
+    near = boxes[np.hypot(*(boxes[:, :2] - np.asarray(pose[:2])).T) < 60.0]
+    if not len(near):
+        return np.zeros(len(plans), bool)
+    fps = [plan_poses(np.asarray(pose, np.float64), np.asarray(p, np.float64), len(p)) for p in plans]
+    gaps = np.asarray(gaps_fn(np.concatenate(fps), car_half, near)).min(axis=1)
+    ends = np.cumsum([len(f) for f in fps])
+    return np.array([(g < 0).any() for g in np.split(gaps, ends[:-1])])
+
+
+def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5.0) -> np.ndarray:
+    """(E, n_wp, 2) robot-frame waypoints of the clean expert route through each exit: the
+    lane-centre polyline from the approach lane through the junction into the exit, from the
+    car's projection on it, every `spacing` m."""
+    from vanderer_jax.data import planner
+    from vanderer_jax.env import towns
+
+    town = towns.get_town(state.town)
+    lane = int(town.lane_index[state.lane])
+    c, s_ = math.cos(float(state.pose[2])), math.sin(float(state.pose[2]))
+    out = []
+    for e in state.exit_nodes:
+        pl = planner.resample_polyline(np.asarray(towns.route_polyline(
+            town, [state.from_node, state.node, e, *_onward(town, state.node, e)], lane=lane, step=0.5),
+            np.float64), 0.5)
+        j = int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1)))
+        idx = np.minimum(j + np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(pl) - 1)
+        d = pl[idx] - state.pose[:2]
+        out.append(np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1))
+    return np.asarray(out)
+
+
+def _onward(town, a: int, b: int) -> list[int]:
+    """One more node past b (away from a), so that the route runs on into the exit road."""
+    from vanderer_jax.data import planner
+
+    g = planner.RoadGraph.from_town(town)
+    nxt = [int(v) for u, v in np.asarray(g.arcs) if int(u) == b and int(v) != a]
+    return nxt[:1]
+
+
 def build(cfg, env):
-    """One jitted function: N final waypoints (robot frame) of each sampler at one state."""
+    """One jitted function: N plans (robot-frame waypoints) of each sampler at one state."""
     import dataclasses
 
     import jax
@@ -119,11 +180,11 @@ def build(cfg, env):
         out = {}
         for name, p in pc.items():
             acts = policy.denoise_actions(params.policy, p, c_t, x_T, chain if p.sampler == "ddpm" else None)
-            out[name] = policy.actions_to_waypoints(acts, p)[:, -1]
+            out[name] = policy.actions_to_waypoints(acts, p)  # (n, H, 2)
         c_n = policy.encode_context_nomad(params.nomad, nc, frames[-nc.context_frames:])
         xn = jax.random.normal(k[2], (n, nc.horizon, 2))
         cn = jax.random.normal(k[3], (nc.num_diffusion_steps, n, nc.horizon, 2))
-        out["nomad"] = guidance.nomad_noise_to_waypoints(params, cfg, c_n, xn.reshape(n, -1), cn)[:, -1]
+        out["nomad"] = guidance.nomad_noise_to_waypoints(params, cfg, c_n, xn.reshape(n, -1), cn)
         return out
 
     return jax.jit(sample, static_argnums=(4,))
@@ -193,6 +254,8 @@ def closed_loop(args, town_names, states, base):
             ex = expert_exits(st, args.routes, args.seed)
             row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
             row["expert"]["unclassified"] = 0.0
+            clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
+            row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
             rows.append(row)
     return rows
 
@@ -229,6 +292,16 @@ def share_table(rows, towns, keys) -> list[str]:
     return lines
 
 
+def clip_table(rows, towns) -> list[str]:
+    keys = (*SAMPLERS, "expert")
+    lines = ["| town | " + " | ".join(LABEL[k] for k in keys) + " |", "|---|" + "---|" * len(keys)]
+    for t in list(towns) + ["pooled"]:
+        rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
+        if rs and all(k + "_clip" in r for r in rs for k in keys):
+            lines.append(f"| {t} | " + " | ".join(f"{np.mean([r[k + '_clip'] for r in rs]):.3f}" for k in keys) + " |")
+    return lines
+
+
 def markdown(rows, towns, args, info) -> str:
     if args.closed_loop:
         return markdown_closed_loop(rows, towns, args, info)
@@ -241,6 +314,9 @@ def markdown(rows, towns, args, info) -> str:
              f"rule from the same lane ({args.routes} routes per state). 'offered': each class's share of the exits "
              f"the states have (a uniform choice).", "",
              *share_table(rows, towns, (*SAMPLERS, "expert")),
+             "", "Curb clips: share of plans whose footprint along the whole plan overlaps a curb (module "
+             "docstring); the expert's is its clean route through each exit, weighted by its exit shares.", "",
+             *clip_table(rows, towns),
              "", f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""]
     return "\n".join(lines)
 
@@ -288,6 +364,10 @@ def main(argv=None):
         params = params._replace(nomad=nparams.nomad)
         if fn is None:
             fn = build(cfg, env)
+            from collisions import box_gaps_fn
+
+            gaps_fn = box_gaps_fn()
+        boxes = curb_boxes(town)
         for si, st in enumerate(states[town]):
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), ti), si)
             t1 = time.time()
@@ -298,13 +378,16 @@ def main(argv=None):
             row = {"town": town, "lane": st.lane, "node": st.node, "dist": st.dist, "exit_classes": cls,
                    "offered": {c: cls.count(c) / len(cls) for c in CLASSES}}
             for name in SAMPLERS:
-                lab = J.classify_exits(st, J.robot_to_world(st.pose, np.asarray(out[name])))
+                lab = J.classify_exits(st, J.robot_to_world(st.pose, np.asarray(out[name])[:, -1]))
+                row[name + "_clip"] = float(plan_clips(st.pose, out[name], boxes, gaps_fn, env._car_half).mean())
                 row[name] = {c: float(sum(cls[e] == c for e in lab if e >= 0)) / args.samples for c in CLASSES}
                 row[name]["unclassified"] = float(np.mean(lab < 0))
                 row[name + "_labels"] = lab.tolist()
             ex = expert_exits(st, args.routes, args.seed)
             row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
             row["expert"]["unclassified"] = 0.0
+            clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
+            row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
             rows.append(row)
             bar.update(1)
     bar.close()
