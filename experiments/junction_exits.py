@@ -26,7 +26,9 @@ from the car with the segment's heading (collisions.plan_poses), overlaps a curb
 the plans that would drive into a curb if the car tracked them exactly. The expert's reference is
 the same test on its clean lane-centre route through each exit (8 waypoints 5 m apart from the
 car's projection, weighted by the route rule's exit shares): what the labels would be without
-route noise.
+route noise. With `--route-noise` (default 0.3 m, the shipped policy's data) the same for the
+data collector's noisy routes (8 draws per exit), and for them faded to the lane centre at the
+nodes (`ExpertConfig.lateral_noise_fade_m` = 10 m).
 
 `--closed-loop CALLS`: instead of one-shot samples, the car is placed at the oldest context pose
 (3 calls, ~13.5 m, behind the approach state) and the policy drives it for CALLS calls, replanning
@@ -74,6 +76,8 @@ def parse_args(argv=None):
     p.add_argument("--tag", default="", help="suffix of the output files (e.g. the weights' name)")
     p.add_argument("--closed-loop", type=int, default=0, metavar="CALLS",
                    help="drive CALLS policy calls from 3 calls before each state instead of sampling once")
+    p.add_argument("--route-noise", type=float, default=0.3, metavar="M",
+                   help="curb clips of the expert's routes with the data's lateral noise too (std M; 0: not)")
     p.add_argument("--out", default=os.path.join(HERE, "results", "junction_exits"))
     return p.parse_args(argv)
 
@@ -126,10 +130,14 @@ def plan_clips(pose, plans, boxes, gaps_fn, car_half) -> np.ndarray:
     return np.array([(g < 0).any() for g in np.split(gaps, ends[:-1])])
 
 
-def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5.0) -> np.ndarray:
-    """(E, n_wp, 2) robot-frame waypoints of the clean expert route through each exit: the
+def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5.0, ecfg=None, rng=None,
+                       draws: int = 1) -> np.ndarray:
+    """(E * draws, n_wp, 2) robot-frame waypoints of the expert route through each exit: the
     lane-centre polyline from the approach lane through the junction into the exit, from the
-    car's projection on it, every `spacing` m."""
+    car's projection on it, every `spacing` m; with `ecfg` (an ExpertConfig with lateral noise)
+    shifted sideways as the data collector's noisy routes are (`draws` per exit, the process
+    started from its stationary spread, faded at the nodes if `ecfg` says so)."""
+    from vanderer_jax.data import expert
     from vanderer_jax.data import planner
     from vanderer_jax.env import towns
 
@@ -141,10 +149,18 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
         pl = planner.resample_polyline(np.asarray(towns.route_polyline(
             town, [state.from_node, state.node, e, *_onward(town, state.node, e)], lane=lane, step=0.5),
             np.float64), 0.5)
-        j = int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1)))
-        idx = np.minimum(j + np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(pl) - 1)
-        d = pl[idx] - state.pose[:2]
-        out.append(np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1))
+        pl = pl[int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1))):]
+        for _ in range(draws if ecfg is not None else 1):
+            q = pl
+            if ecfg is not None:
+                burn = int(4 * ecfg.lateral_noise_length_m / ecfg.resolution)  # forget the 0 start
+                off = expert.lateral_noise(len(pl) + burn, ecfg, rng)[burn:]
+                if ecfg.lateral_noise_fade_m > 0:
+                    off = off * expert.node_fade(pl, town.nodes, town.node_radius, ecfg.lateral_noise_fade_m)
+                q = planner.resample_polyline(expert.shift_sideways(pl, off), 0.5)
+            idx = np.minimum(np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(q) - 1)
+            d = q[idx] - state.pose[:2]
+            out.append(np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1))
     return np.asarray(out)
 
 
@@ -256,6 +272,11 @@ def closed_loop(args, town_names, states, base):
             row["expert"]["unclassified"] = 0.0
             clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
             row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+            for key, ecfg in noisy.items():
+                d = 8
+                clip = plan_clips(st.pose, expert_route_plans(st, ecfg=ecfg, rng=nrng, draws=d), boxes, gaps_fn,
+                                  env._car_half).reshape(-1, d).mean(1)
+                row[key + "_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
             rows.append(row)
     return rows
 
@@ -293,7 +314,7 @@ def share_table(rows, towns, keys) -> list[str]:
 
 
 def clip_table(rows, towns) -> list[str]:
-    keys = (*SAMPLERS, "expert")
+    keys = (*SAMPLERS, "expert", *(k for k in ("expert_noisy", "expert_faded") if rows and k + "_clip" in rows[0]))
     lines = ["| town | " + " | ".join(LABEL[k] for k in keys) + " |", "|---|" + "---|" * len(keys)]
     for t in list(towns) + ["pooled"]:
         rs = rows if t == "pooled" else [r for r in rows if r["town"] == t]
@@ -344,8 +365,8 @@ def main(argv=None):
     from vanderer_jax.config import get_preset
     from vanderer_jax.env import make_env
 
-    if args.states_per_town < 1 or args.samples < 1 or args.routes < 1 or args.closed_loop < 0:
-        raise SystemExit("--states-per-town, --samples and --routes must be >= 1, --closed-loop >= 0")
+    if args.states_per_town < 1 or args.samples < 1 or args.routes < 1 or args.closed_loop < 0 or args.route_noise < 0:
+        raise SystemExit("--states-per-town, --samples and --routes must be >= 1, --closed-loop and --route-noise >= 0")
     enable_compilation_cache()
     t0 = time.time()
     town_names = [t for t in args.towns.split(",") if t]
@@ -357,6 +378,15 @@ def main(argv=None):
         info = {"states": len(rows), "seconds": time.time() - t0}
         return write(args, rows, town_names, info, "_closed_loop")
     fn, rows, compile_s = None, [], 0.0
+    from vanderer_jax.data.expert import ExpertConfig
+
+    noisy = {}
+    if args.route_noise > 0:  # the data collector's noisy routes, and the same faded at the nodes
+        noisy = {"expert_noisy": ExpertConfig(lateral_noise_m=args.route_noise),
+                 "expert_faded": ExpertConfig(lateral_noise_m=args.route_noise, lateral_noise_fade_m=10.0)}
+        LABEL.update({"expert_noisy": f"expert route + noise {args.route_noise:g} m",
+                      "expert_faded": f"expert route + noise {args.route_noise:g} m faded at nodes (10 m)"})
+    nrng = np.random.default_rng([args.seed, 991])
     bar = tqdm(total=sum(len(v) for v in states.values()), desc="junction exits", unit="state")
     for ti, town in enumerate(town_names):
         params, cfg, _ = pretrained.load_params(base, "random", town=town, weights_dir=args.weights)
@@ -388,6 +418,11 @@ def main(argv=None):
             row["expert"]["unclassified"] = 0.0
             clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
             row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+            for key, ecfg in noisy.items():
+                d = 8
+                clip = plan_clips(st.pose, expert_route_plans(st, ecfg=ecfg, rng=nrng, draws=d), boxes, gaps_fn,
+                                  env._car_half).reshape(-1, d).mean(1)
+                row[key + "_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
             rows.append(row)
             bar.update(1)
     bar.close()

@@ -292,3 +292,36 @@ def test_curb_recovery_geometry():
     o = CR.curb_offset(w, 20.0)
     assert CR.into_curb(np.array([o + 1e-3]), np.array([20.0]), w)[0]
     assert not CR.into_curb(np.array([o - 1e-3]), np.array([20.0]), w)[0]
+
+
+def test_plan_clips_and_clean_expert_routes():
+    """A plan that drives through a curb box clips, one beside it does not; the clean expert
+    route through every exit of real junction approaches stays off the curbs, and the data's
+    noisy routes clip more often than the same routes faded at the nodes."""
+    import _junctions as J
+    import junction_exits as JE
+    from collisions import box_gaps_fn
+    from vanderer_jax.data.expert import ExpertConfig
+
+    gaps, half = box_gaps_fn(), np.array([2.1, 0.9], np.float32)
+    box = np.array([[10.0, 0.0, 0.0, 1.0, 1.0, 0.5, 0.0]], np.float32)  # x, y, z, half sizes, yaw
+    pose = np.array([0.0, 0.0, 0.0])
+    through = np.array([[[5.0, 0.0], [12.0, 0.0]]])
+    beside = np.array([[[5.0, 4.0], [12.0, 4.0]]])
+    assert JE.plan_clips(pose, through, box, gaps, half).tolist() == [True]
+    assert JE.plan_clips(pose, beside, box, gaps, half).tolist() == [False]
+    states = J.approach_states("town01", 6, 0)
+    boxes = JE.curb_boxes("town01")
+    rng = np.random.default_rng(0)
+    clean, noisy, faded = [], [], []
+    for st in states:
+        plans = JE.expert_route_plans(st)
+        assert plans.shape == (len(st.exit_nodes), 8, 2)
+        assert np.all(np.diff(plans[:, :, 0], axis=1)[:, :2] > 3.0)  # forward, ~5 m apart, at first
+        clean.append(JE.plan_clips(st.pose, plans, boxes, gaps, half).mean())
+        for out, fade in ((noisy, 0.0), (faded, 10.0)):
+            p = JE.expert_route_plans(st, ecfg=ExpertConfig(lateral_noise_m=0.6, lateral_noise_fade_m=fade), rng=rng,
+                                      draws=8)
+            out.append(JE.plan_clips(st.pose, p, boxes, gaps, half).mean())
+    assert max(clean) == 0.0
+    assert np.mean(noisy) > np.mean(faded) + 0.05
