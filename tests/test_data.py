@@ -478,6 +478,10 @@ def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
     for i in np.flatnonzero(~relabel[: n - 8]):
         np.testing.assert_array_equal(fut[i], poses[i:i + 9])
     np.testing.assert_array_equal(fut[:, 0], poses)
+    rows = np.array([n - 1, 0, 7, 3, 7])  # some windows only (any order, repeats): the same rows
+    fr, rr = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0, rows=rows)
+    np.testing.assert_array_equal(fr, fut[rows])
+    np.testing.assert_array_equal(rr, relabel[rows])
     with pytest.raises(ValueError, match="length_m"):
         recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 0.0)
     # the sampler reads the label windows when given them, the driven poses otherwise

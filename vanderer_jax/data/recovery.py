@@ -29,6 +29,7 @@ MATCH_M = 3.0  # ... and its centre line within this distance
 DISC_MARGIN_M = 2.0  # "open road": farther than node radius + this from every junction node
 LANE_STEP_M = 0.5  # lane centre lines resampled at this spacing for the nearest-point search
 _CHUNK = 200  # poses per nearest-point block (only lane points near the block are compared)
+_CELL_M = 40.0  # poses are blocked by grid cells of this size
 
 
 def lane_points(town):
@@ -52,17 +53,23 @@ def match(xy, head, pts, tan):
     n = len(xy)
     idx, dist = np.full(n, -1), np.full(n, np.inf)
     cos_max = math.cos(math.radians(MATCH_DEG))
+    # blocks of poses that lie close together (sorted by a coarse grid cell), so that each block's
+    # bounding box, and the lane points compared with it, stay small
+    cell = np.floor(np.asarray(xy, np.float64) / _CELL_M).astype(np.int64)
+    order = np.lexsort((cell[:, 1], cell[:, 0])) if n else np.zeros(0, np.int64)
     for a in range(0, n, _CHUNK):
-        q, h = xy[a:a + _CHUNK], head[a:a + _CHUNK]
+        rows = order[a:a + _CHUNK]
+        q, h = xy[rows], head[rows]
         lo, hi = q.min(0) - MATCH_M - 1.0, q.max(0) + MATCH_M + 1.0
         near = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
         if not len(near):
             continue
-        d = np.linalg.norm(q[:, None] - pts[near][None], axis=-1)
+        diff = q[:, None] - pts[near][None]
+        d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
         d[h @ tan[near].T < cos_max] = np.inf
         k = d.argmin(1)
-        dist[a:a + _CHUNK] = d[np.arange(len(q)), k]
-        idx[a:a + _CHUNK] = np.where(np.isfinite(dist[a:a + _CHUNK]), near[k], -1)
+        dist[rows] = d[np.arange(len(q)), k]
+        idx[rows] = np.where(np.isfinite(dist[rows]), near[k], -1)
     t = tan[np.maximum(idx, 0)]
     rel = xy - pts[np.maximum(idx, 0)]
     offset = rel[:, 0] * t[:, 1] - rel[:, 1] * t[:, 0]
@@ -84,11 +91,13 @@ def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, 
     return ok, offset, np.stack([t[:, 1], -t[:, 0]], 1)
 
 
-def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float):
+def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
     with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module
     docstring), and (N,) bool: the window was relabelled. Frames without `horizon` later frames of
-    the same drive get their window clamped to the drive's end (no window index points at them)."""
+    the same drive get their window clamped to the drive's end (no window index points at them).
+    `rows` (R,): only the windows of these frames, (R, horizon + 1, 3) and (R,); the lanes are
+    matched only at the poses those windows cover (the same values as the full call's rows)."""
     from vanderer_jax.env import towns as towns_mod
 
     if not length_m > 0:
@@ -96,26 +105,29 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
     poses = np.asarray(poses, np.float64)
     drive, step = np.asarray(drive), np.asarray(step, np.int64)
     n = len(poses)
+    rows = np.arange(n) if rows is None else np.asarray(rows, np.int64)
+    k = np.arange(horizon + 1)
+    j = np.minimum(rows[:, None] + k[None], n - 1)  # (R, H+1)
+    need = np.unique(j)
     ok = np.zeros(n, bool)
     offset = np.zeros(n)
     normal = np.zeros((n, 2))
+    tids = np.asarray(town)
     for tid, name in enumerate(town_names):
-        sel = np.flatnonzero(np.asarray(town) == tid)
+        sel = need[tids[need] == tid]
         if len(sel):
             ok[sel], offset[sel], normal[sel] = open_road_offsets(poses[sel], towns_mod.get_town(name))
-    k = np.arange(horizon + 1)
-    j = np.minimum(np.arange(n)[:, None] + k[None], n - 1)  # (N, H+1)
-    same = (drive[j] == drive[:, None]) & (step[j] - step[:, None] == k[None])
+    same = (drive[j] == drive[rows, None]) & (step[j] - step[rows, None] == k[None])
     step_len = np.zeros(n)
     step_len[1:] = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
     s = np.cumsum(step_len)
-    dist = s[j] - s[:, None]  # distance driven from the current pose to each waypoint
+    dist = s[j] - s[rows, None]  # distance driven from the current pose to each waypoint
     lead = np.cumprod(same & ok[j], axis=1).astype(bool)  # waypoints before the first off-road one
     relabel = lead[:, 0]
-    shift = np.where(lead, offset[:, None] * np.exp(-dist / float(length_m)) - offset[j], 0.0)
-    vec = shift[..., None] * normal[j]  # (N, H+1, 2) the sideways moves
+    shift = np.where(lead, offset[rows, None] * np.exp(-dist / float(length_m)) - offset[j], 0.0)
+    vec = shift[..., None] * normal[j]  # (R, H+1, 2) the sideways moves
     last = np.maximum(lead.sum(1) - 1, 0)  # the last relabelled waypoint
-    carried = vec[np.arange(n), last]  # moves the rest of the window along with it
+    carried = vec[np.arange(len(rows)), last]  # moves the rest of the window along with it
     vec = np.where(lead[..., None], vec, np.where(relabel[:, None, None], carried[:, None], 0.0))
     vec[:, 0] = 0.0  # the current pose is where the car is
     fut = poses[j].copy()
@@ -144,16 +156,18 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
 
     poses = np.asarray(poses, np.float64)
     index = np.asarray(index)
-    _, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m)
+    _, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m, rows=index)
+    offs = np.arange(-(context_frames - 1), 1)
     ok = np.zeros(len(poses), bool)
     normal = np.zeros((len(poses), 2))
     offset = np.zeros(len(poses))
+    need = np.unique(index[:, None] + offs)  # the windows' context poses (lanes matched there only)
+    tids = np.asarray(town)
     for tid, name in enumerate(town_names):
-        sel = np.flatnonzero(np.asarray(town) == tid)
+        sel = need[tids[need] == tid]
         if len(sel):
             ok[sel], offset[sel], normal[sel] = open_road_offsets(poses[sel], towns_mod.get_town(name))
-    offs = np.arange(-(context_frames - 1), 1)
-    cand = index[relabel[index] & np.all(ok[index[:, None] + offs], axis=1)]
+    cand = index[relabel & np.all(ok[index[:, None] + offs], axis=1)]
     if cand.size == 0:
         raise ValueError("perturbed_windows: no open-road windows to perturb")
     frames = np.sort(rng.choice(cand, size=min(int(n), cand.size), replace=False))
@@ -174,5 +188,5 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
     # the labels from the perturbed pose: the driven future's progress, the way back from there
     pert = poses.copy()
     pert[frames] = ctx[:, -1]
-    fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m)
-    return frames, ctx.astype(np.float32), fut[frames]
+    fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m, rows=frames)
+    return frames, ctx.astype(np.float32), fut
