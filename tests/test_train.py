@@ -284,6 +284,18 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert cfg.vae.scale_factor == pytest.approx(man["nets"]["vae"]["scale_factor"])
     assert mans["policy"]["town"] == "town01"
     assert os.path.exists(os.path.join(wdir, "train_curves_vae_policy_world_model.png"))  # named by the nets trained
+    # --init-from: the policy trains on from the unpacked one (its sha in the manifest), at half the rate
+    out2, stdout2 = _device_run(tmp_path / "warm", "policy", ["--vae-from", wdir, "--init-from", wdir,
+                                                              "--no-finetune"])
+    man2 = json.load(open(os.path.join(out2, "manifest.json")))
+    want = json.load(open(os.path.join(wdir, "policy.json")))["sha256"]
+    assert man2["nets"]["policy"]["init_from"]["sha256"] == want and man2["nets"]["policy"]["finetune"]
+    assert man2["nets"]["policy"]["train_config"]["lr"] == pytest.approx(
+        0.5 * tr.DEFAULTS["policy"].lr) and "policy: from" in stdout2
+    for bad in (["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
+                ["--init-from", str(tmp_path / "none")]):
+        with pytest.raises(SystemExit):
+            device_train.parse(["--out", str(tmp_path / "o"), *bad])
 
 
 def test_exact_step_counts_with_partial_chunks(tmp_path):
