@@ -173,6 +173,20 @@ def _onward(town, a: int, b: int) -> list[int]:
     return nxt[:1]
 
 
+def expert_shares(ex: np.ndarray, cls: list[str]) -> dict:
+    """The expert's left / straight / right shares from its per-exit shares `ex` (E,)."""
+    out = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
+    return {**out, "unclassified": 0.0}
+
+
+def expert_clip(state, ex, boxes, gaps_fn, car_half, ecfg=None, rng=None, draws: int = 8) -> float:
+    """Share of the expert's routes through the exits (`expert_route_plans`; with `ecfg`'s noise,
+    `draws` per exit) that clip a curb, weighted by its exit shares `ex` (E,)."""
+    plans = expert_route_plans(state, ecfg=ecfg, rng=rng, draws=draws)
+    clip = plan_clips(state.pose, plans, boxes, gaps_fn, car_half).reshape(len(ex), -1).mean(1)
+    return float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+
+
 def build(cfg, env):
     """One jitted function: N plans (robot-frame waypoints) of each sampler at one state."""
     import dataclasses
@@ -268,15 +282,7 @@ def closed_loop(args, town_names, states, base):
                 row[key]["unclassified"] = float(lab < 0)
                 row[key + "_final_pose"] = out[s][si, -1].round(2).tolist()
             ex = expert_exits(st, args.routes, args.seed)
-            row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
-            row["expert"]["unclassified"] = 0.0
-            clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
-            row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
-            for key, ecfg in noisy.items():
-                d = 8
-                clip = plan_clips(st.pose, expert_route_plans(st, ecfg=ecfg, rng=nrng, draws=d), boxes, gaps_fn,
-                                  env._car_half).reshape(-1, d).mean(1)
-                row[key + "_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+            row["expert"] = expert_shares(ex, cls)
             rows.append(row)
     return rows
 
@@ -414,15 +420,10 @@ def main(argv=None):
                 row[name]["unclassified"] = float(np.mean(lab < 0))
                 row[name + "_labels"] = lab.tolist()
             ex = expert_exits(st, args.routes, args.seed)
-            row["expert"] = {c: float(sum(ex[e] for e in range(len(cls)) if cls[e] == c)) for c in CLASSES}
-            row["expert"]["unclassified"] = 0.0
-            clip = plan_clips(st.pose, expert_route_plans(st), boxes, gaps_fn, env._car_half)
-            row["expert_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+            row["expert"] = expert_shares(ex, cls)
+            row["expert_clip"] = expert_clip(st, ex, boxes, gaps_fn, env._car_half)
             for key, ecfg in noisy.items():
-                d = 8
-                clip = plan_clips(st.pose, expert_route_plans(st, ecfg=ecfg, rng=nrng, draws=d), boxes, gaps_fn,
-                                  env._car_half).reshape(-1, d).mean(1)
-                row[key + "_clip"] = float(np.dot(ex, clip)) if ex.sum() > 0 else float(clip.mean())
+                row[key + "_clip"] = expert_clip(st, ex, boxes, gaps_fn, env._car_half, ecfg, nrng)
             rows.append(row)
             bar.update(1)
     bar.close()
