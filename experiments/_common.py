@@ -83,17 +83,34 @@ def runs_archive(folder: str) -> str:
     return os.path.normpath(folder) + ".txz"
 
 
+ARCHIVE_MAX_BYTES = 15 * 2 ** 20  # a tracked file stays under 16 MiB (a device call carries 64 MiB)
+
+
+def runs_archives(folder: str) -> list[str]:
+    """`<folder>.txz` and the per-method parts `<folder>.<method>.txz` that exist (pack_runs)."""
+    import glob
+
+    base = os.path.normpath(folder)
+    return [a for a in [base + ".txz", *sorted(glob.glob(glob.escape(base) + ".*.txz"))] if os.path.exists(a)]
+
+
 def unpack_runs(folder: str) -> int:
-    """Extract the runs of `<folder>.txz` that `folder` lacks; never overwrites a run there (a
-    rerun's or --force's newer JSON wins). The finished runs ship as xz archives, not loose JSONs
-    (15 MB -> 1.5 MB): a device call carries the whole tracked tree, 64 MiB at most. Returns the
-    number of runs extracted."""
+    """Extract the runs of `<folder>.txz` (and its per-method parts) that `folder` lacks; never
+    overwrites a run there (a rerun's or --force's newer JSON wins). The finished runs ship as xz
+    archives, not loose JSONs (15 MB -> 1.5 MB): a device call carries the whole tracked tree, 64
+    MiB at most. Returns the number of runs extracted."""
+    parent, name = os.path.split(os.path.normpath(folder))
+    n = 0
+    for archive in runs_archives(folder):
+        n += _unpack_archive(archive, parent, name)
+    if n:
+        print(f"unpacked {n} runs from {os.path.relpath(runs_archive(folder))}", file=sys.stderr)
+    return n
+
+
+def _unpack_archive(archive: str, parent: str, name: str) -> int:
     import tarfile
 
-    archive = runs_archive(folder)
-    if not os.path.exists(archive):
-        return 0
-    parent, name = os.path.split(os.path.normpath(folder))
     n = 0
     with tarfile.open(archive, "r:xz") as tar:
         for m in tar.getmembers():
@@ -110,23 +127,38 @@ def unpack_runs(folder: str) -> int:
                 f.write(data)
             os.replace(tmp, dest)  # a run file is whole or absent, as the sweep writes them
             n += 1
-    if n:
-        print(f"unpacked {n} runs from {os.path.relpath(archive)}", file=sys.stderr)
     return n
 
 
 def pack_runs(folder: str) -> str:
     """Write every run JSON of `folder`, and its `.decisions.npz`, into `<folder>.txz` (sorted,
-    fixed mtimes, so an unchanged folder packs to the same bytes); atomic. Run `python experiments/pack_runs.py FOLDER` after a
-    sweep adds runs that should ship."""
-    import io
-    import tarfile
-
+    fixed mtimes, so an unchanged folder packs to the same bytes); atomic. Over ARCHIVE_MAX_BYTES,
+    one archive per method: the first in `<folder>.txz`, the others in `<folder>.<method>.txz`.
+    Run `python experiments/pack_runs.py FOLDER` after a sweep adds runs that should ship."""
     parent, name = os.path.split(os.path.normpath(folder))
     files = sorted(f for f in os.listdir(folder) if f.endswith(".json") or f.endswith(".decisions.npz"))
     if not any(f.endswith(".json") for f in files):
         raise SystemExit(f"no run JSONs in {folder}")
     archive = runs_archive(folder)
+    for old in runs_archives(folder)[1:]:
+        os.remove(old)  # stale parts of an earlier pack
+    _write_archive(archive, folder, name, files)
+    if os.path.getsize(archive) > ARCHIVE_MAX_BYTES:
+        # too large for one tracked file: one archive per method (run ids are <method>_<town>_s<seed>)
+        by_method: dict[str, list[str]] = {}
+        for f in files:
+            by_method.setdefault(f.split("_town")[0], []).append(f)
+        first, *rest = sorted(by_method)
+        _write_archive(archive, folder, name, by_method[first])
+        for m in rest:
+            _write_archive(f"{os.path.normpath(folder)}.{m}.txz", folder, name, by_method[m])
+    return archive
+
+
+def _write_archive(archive: str, folder: str, name: str, files: list[str]) -> None:
+    import io
+    import tarfile
+
     tmp = archive + ".tmp"
     with tarfile.open(tmp, "w:xz", preset=9) as tar:
         for f in files:
@@ -136,7 +168,6 @@ def pack_runs(folder: str) -> str:
             info.size, info.mtime, info.mode = len(data), 0, 0o644
             tar.addfile(info, io.BytesIO(data))
     os.replace(tmp, archive)
-    return archive
 
 
 def run_length(args, town: str) -> tuple[int, float | None]:
