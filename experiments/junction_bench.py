@@ -72,6 +72,7 @@ def parse_args(argv=None):
     p.add_argument("--policy", action="append", default=[], metavar="FIELD=VALUE",
                    help="PolicyConfig override (repeatable), e.g. sampler=ddpm")
     p.add_argument("--tag", default="", help="suffix of the result files (variants of one protocol)")
+    p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     return p.parse_args(argv)
 
 
@@ -165,7 +166,8 @@ class Runner:
 
         if town not in self.params:
             strategy = self.cfg0.guidance.strategy
-            params, cfg, _ = pretrained.load_params(self.cfg0, strategy, town=town)
+            params, cfg, _ = pretrained.load_params(self.cfg0, strategy, town=town,
+                                                    weights_dir=self.args.weights)
             if self.step is None or cfg != self.cfg:
                 self.cfg = cfg
                 self.step = self.guidance.make_guided_step(cfg, env=self.env if self.needs_env else None)
