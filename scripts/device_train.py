@@ -120,6 +120,9 @@ def parse(argv=None):
                    help="each perturbed window is drawn this many times as often as a frame's window")
     p.add_argument("--augment-yaw-deg", type=float, default=30.0)
     p.add_argument("--augment-offset-m", type=float, default=1.0)
+    p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
+                   help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
+                        "R times as often as the others")
     args = p.parse_args(argv)
     if args.augment and not args.recovery_length:
         p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
@@ -129,6 +132,8 @@ def parse(argv=None):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
         p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
+    if args.junction_repeat < 1:
+        p.error("--junction-repeat must be >= 1")
     return args
 
 
@@ -413,6 +418,23 @@ def main_train(args) -> int:
         log(f"augment: {info}")
         return {"latents": lat, "futures": fut, "town": town, "repeat": args.augment_repeat}
 
+    def junction_repeat(cfg) -> np.ndarray:
+        """--junction-repeat as train_policy_net's window_repeat: R at the frames whose window
+        reaches a junction disc, 1 elsewhere."""
+        from vanderer_jax.data import recovery
+
+        idx = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
+        near = recovery.junction_windows(train.poses, train.drive, train.step, train.town,
+                                         train.town_names, idx, cfg.horizon)
+        rep = np.ones(len(train), np.int32)
+        rep[idx[near]] = args.junction_repeat
+        info = {"repeat": args.junction_repeat, "windows": int(idx.size), "junction_windows": int(near.sum()),
+                "share": round(float(near.mean()), 4)}
+        run.manifest["junction_repeat"] = info
+        run.write_manifest()
+        log(f"junction windows: {info}")
+        return rep
+
     def common(kind, cfg, info, stored_val=None, extra=None):
         if kind in ("policy", "nomad") and args.recovery_length:
             extra = {"recovery_length_m": args.recovery_length, **(extra or {})}
@@ -420,6 +442,8 @@ def main_train(args) -> int:
             extra = {"augment": run.manifest.get("augment"), **(extra or {})}
         if kind == "policy" and args.init_from:
             extra = {"init_from": run.manifest.get("init_from"), **(extra or {})}
+        if kind == "policy" and args.junction_repeat > 1:
+            extra = {"junction_repeat": run.manifest.get("junction_repeat"), **(extra or {})}
         return {"net": kind, "config": config_dict(cfg), "preset": preset.name, "data_hash": dm["content_hash"],
                 "town_hash": run.manifest["town_hash"], "device": dev, "store_dtype": args.store_dtype,
                 "val_loss_stored": stored_val, **info, **(extra or {})}
@@ -497,6 +521,8 @@ def main_train(args) -> int:
         fut = recovery_labels(cfg.horizon)
         if kind == "policy" and args.augment:
             fut = {**fut, "extra_train": perturbed(cfg)}
+        if kind == "policy" and args.junction_repeat > 1:
+            fut = {**fut, "window_repeat": junction_repeat(cfg)}
         init, tc_k = None, tc_for(kind)
         if kind == "policy" and args.init_from:
             init, init_man = warm_start_policy(preset, args.init_from)

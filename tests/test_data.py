@@ -497,6 +497,32 @@ def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
     assert not np.allclose(a_rec, a_driven)
 
 
+def test_junction_windows_are_those_that_reach_a_node_disc():
+    """Three drives: one on the open road, one that starts at a junction node, one that ends at
+    it. A window counts when one of its own drive's poses (itself and the next `horizon`) lies in
+    a node disc, not when the next drive's first pose does."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town01")
+    nodes, radius = np.asarray(town.nodes), np.asarray(town.node_radius)
+    lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    mid = np.asarray(lane[len(lane) // 2], np.float64)
+    assert np.all(np.linalg.norm(nodes - mid, axis=1) > radius + 10.0)  # open road
+    far, at_node = np.tile(np.r_[mid, 0.0], (10, 1)), np.r_[nodes[0], 0.0][None]
+    poses = np.concatenate([far, at_node, far[:4], far, at_node]).astype(np.float32)
+    drive = np.repeat([0, 1, 2], [10, 5, 11]).astype(np.int64)
+    step = np.concatenate([np.arange(10), np.arange(5), np.arange(11)]).astype(np.int32)
+    tid = np.zeros(len(poses), np.int32)
+    got = recovery.junction_windows(poses, drive, step, tid, ("town01",), np.arange(len(poses)), 8)
+    want = np.zeros(len(poses), bool)
+    want[10] = True  # drive 1: only the window at the node (the later ones start after it)
+    want[15 + 2:] = True  # drive 2: the windows from its frame 2 on reach its frame 10
+    np.testing.assert_array_equal(got, want)
+    # with horizon 9 drive 2's frame 1 reaches the node too, its frame 0 does not
+    got9 = recovery.junction_windows(poses, drive, step, tid, ("town01",), np.array([16, 15]), 9)
+    np.testing.assert_array_equal(got9, [True, False])
+
+
 def test_perturbed_windows_turn_and_shift_the_car_and_label_the_way_back():
     """Along a long lane of town01: each perturbed window's car is turned <= the yaw bound and
     shifted with its stadium clear of the curb, its context carries the perturbation whole or

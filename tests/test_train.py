@@ -219,6 +219,16 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
     r5 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=2, progress=False,
                              futures_train=fut, extra_train=lat_extra)
     assert r5.info["extra_windows"] == 6
+    # window_repeat draws a frame's window that many times as often (--junction-repeat)
+    rep = np.ones(len(train), np.int32)
+    rep[idx[:4]] = 3
+    r6 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=2, progress=False,
+                             futures_train=fut, window_repeat=rep, extra_train=lat_extra)
+    assert r6.info["windows"] == idx.size + 8 + 6 and r6.info["extra_windows"] == 6
+    for bad in (rep[:-1], np.zeros(len(train), np.int32)):
+        with pytest.raises(ValueError, match="window_repeat"):
+            tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=1, progress=False,
+                                window_repeat=bad)
 
 
 def test_world_model_trainer_few_steps(synth):
@@ -286,14 +296,16 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert os.path.exists(os.path.join(wdir, "train_curves_vae_policy_world_model.png"))  # named by the nets trained
     # --init-from: the policy trains on from the unpacked one (its sha in the manifest), at half the rate
     out2, stdout2 = _device_run(tmp_path / "warm", "policy", ["--vae-from", wdir, "--init-from", wdir,
-                                                              "--no-finetune"])
+                                                              "--no-finetune", "--junction-repeat", "3"])
     man2 = json.load(open(os.path.join(out2, "manifest.json")))
+    jr = man2["nets"]["policy"]["junction_repeat"]  # --junction-repeat: those windows drawn 3 times
+    assert jr["repeat"] == 3 and man2["nets"]["policy"]["windows"] == jr["windows"] + 2 * jr["junction_windows"]
     want = json.load(open(os.path.join(wdir, "policy.json")))["sha256"]
     assert man2["nets"]["policy"]["init_from"]["sha256"] == want and man2["nets"]["policy"]["finetune"]
     assert man2["nets"]["policy"]["train_config"]["lr"] == pytest.approx(
         0.5 * tr.DEFAULTS["policy"].lr) and "policy: from" in stdout2
     for bad in (["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
-                ["--init-from", str(tmp_path / "none")]):
+                ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"]):
         with pytest.raises(SystemExit):
             device_train.parse(["--out", str(tmp_path / "o"), *bad])
 

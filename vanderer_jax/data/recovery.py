@@ -91,6 +91,32 @@ def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, 
     return ok, offset, np.stack([t[:, 1], -t[:, 0]], 1)
 
 
+def junction_windows(poses, drive, step, town, town_names, index, horizon: int,
+                     margin_m: float = DISC_MARGIN_M) -> np.ndarray:
+    """(len(index),) bool: the window at each frame of `index` (that frame and its `horizon` later
+    frames of the same drive) has a pose within node radius + `margin_m` of a junction node: the
+    windows whose labels turn or cross a junction, where the open-road relabelling does not
+    apply."""
+    from vanderer_jax.env import towns as towns_mod
+
+    poses = np.asarray(poses, np.float64)
+    drive, step, tids = np.asarray(drive), np.asarray(step, np.int64), np.asarray(town)
+    index = np.asarray(index, np.int64)
+    n = len(poses)
+    near = np.zeros(n, bool)
+    for tid, name in enumerate(town_names):
+        sel = np.nonzero(tids == tid)[0]
+        if len(sel):
+            t = towns_mod.get_town(name)
+            nodes, radius = np.asarray(t.nodes, np.float64), np.asarray(t.node_radius, np.float64)
+            d = np.linalg.norm(poses[sel, None, :2] - nodes[None], axis=-1)
+            near[sel] = np.any(d <= radius + margin_m, axis=1)
+    k = np.arange(horizon + 1)
+    j = np.minimum(index[:, None] + k[None], n - 1)
+    same = (drive[j] == drive[index, None]) & (step[j] - step[index, None] == k[None])
+    return np.any(near[j] & same, axis=1)
+
+
 def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
     with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module

@@ -577,7 +577,8 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
                      tc: TrainConfig | None = None, steps=None, budget_s=None, deadline=None,
                      ckpt_path=None, log_path=None, progress=True, log=print, seed: int = 0,
                      cache: dict | None = None, resume: bool = True, futures_train=None, futures_val=None,
-                     freeze_context: bool = False, extra_train: dict | None = None):
+                     freeze_context: bool = False, extra_train: dict | None = None,
+                     window_repeat=None):
     """Train `kind` = "policy" (our DP; obs = latents) or "nomad" (obs = uint8 frames) on the
     windows of `train` (of one `town` for a fine-tune, starting from `init`); `futures_*`
     (N, H+1, 3): per-frame label windows (`data.recovery.recovery_futures`) in place of the
@@ -587,6 +588,8 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     their context latents (oldest first), or with `freeze_context` "features": (n, D) their
     contexts encoded by `init`'s encoder; "futures": (n, H+1, 3) their label windows; "town": (n,)
     indices into `train.town_names`; optional "repeat": how many times as often each is drawn}.
+    `window_repeat` (len(train),) ints >= 1: the window at each frame is drawn that many times as
+    often (e.g. the junction windows, `data.recovery.junction_windows`; full trainer only).
     Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
@@ -595,6 +598,11 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         if kind != "policy" or want not in extra_train:
             raise ValueError(f"extra_train for {'a frozen context' if freeze_context else 'a full'} "
                              f"policy trainer holds {want!r} (kind 'policy'), got {sorted(extra_train)} for {kind!r}")
+    if window_repeat is not None:
+        window_repeat = np.asarray(window_repeat)
+        if freeze_context or window_repeat.shape != (len(train),) or not np.all(window_repeat >= 1):
+            raise ValueError(f"window_repeat: (len(train),) = ({len(train)},) ints >= 1 for the full "
+                             f"trainer, got shape {window_repeat.shape}" + (" with freeze_context" if freeze_context else ""))
     tc = tc or DEFAULTS[kind]
     if init is not None and tc is DEFAULTS[kind]:
         tc = dataclasses.replace(tc, lr=tc.lr * FINETUNE_LR_FRAC)
@@ -609,6 +617,9 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     else:
         params, lf, sf = nomad_task(cfg, key, tc, init=init)
     data, vdata, idx = _window_splits(train, val, obs_train, obs_val, cfg, town, futures_train, futures_val)
+    if window_repeat is not None:
+        idx = np.repeat(idx, window_repeat[idx].astype(np.int64)).astype(np.int32)
+        data = {**data, "index": _dev(idx)}
     if extra_train is not None:
         data, idx = _append_windows(data, idx, train, extra_train, town, futures_train)
     name = kind if town is None else f"{kind}_{town}"
