@@ -70,29 +70,27 @@ def drive_fn(env, cfg, num_calls, plan: str = "route"):
     def run(routes, st):
         rgb0 = st.obs["rgb"]
 
-        def one(carry, _):
-            st, prog = carry
-            pose = st.info["pose"]
-            prog, wp, dev, left = jax.vmap(expert.route_waypoints, (0, 0, 0, 0, None))(
-                routes.points, routes.length, prog, pose, cfg)
-            ok = (left >= need) & (dev <= cfg.max_deviation)
-            if plan == "labels":
-                wp = jax.vmap(expert._world_to_robot)(pose, label_poses(st, prog))
-            st2 = step(st, wp)
-            st2 = st2.replace(obs={"rgb": rgb0})  # the frame is never used: no render
-            return (st2, prog), (ok, st2.info["collision_onsets"], jnp.sum(st2.info["substep_contact"], -1))
+        def expert_call(s, prog, wp=None):
+            """One expert call from env state `s`: the route's next waypoints (or `wp`, robot
+            frame) stepped; returns (state, progress, deviation, route left)."""
+            prog, w, dev, left = jax.vmap(expert.route_waypoints, (0, 0, 0, 0, None))(
+                routes.points, routes.length, prog, s.info["pose"], cfg)
+            s2 = step(s, w if wp is None else wp(s, prog))
+            return s2.replace(obs={"rgb": rgb0}), prog, dev, left  # the frame is never used: no render
 
-        def label_poses(st, prog):
-            """(B, H, 2) world: where the expert's next H calls from `st` take the car."""
+        def label_plan(s, prog):
+            """(B, H, 2) robot frame: where the expert's next H calls from `s` take the car."""
             def ahead(carry, _):
-                s, pr = carry
-                pr, w, _, _ = jax.vmap(expert.route_waypoints, (0, 0, 0, 0, None))(
-                    routes.points, routes.length, pr, s.info["pose"], cfg)
-                s = step(s, w).replace(obs={"rgb": rgb0})
-                return (s, pr), s.info["pose"][:, :2]
+                s2, pr, _, _ = expert_call(*carry)
+                return (s2, pr), s2.info["pose"][:, :2]
 
-            _, xy = jax.lax.scan(ahead, (st, prog), None, length=cfg.horizon)
-            return jnp.swapaxes(xy, 0, 1)
+            _, xy = jax.lax.scan(ahead, (s, prog), None, length=cfg.horizon)
+            return jax.vmap(expert._world_to_robot)(s.info["pose"], jnp.swapaxes(xy, 0, 1))
+
+        def one(carry, _):
+            st2, prog, dev, left = expert_call(*carry, wp=label_plan if plan == "labels" else None)
+            ok = (left >= need) & (dev <= cfg.max_deviation)
+            return (st2, prog), (ok, st2.info["collision_onsets"], jnp.sum(st2.info["substep_contact"], -1))
 
         prog0 = jnp.zeros(st.info["pose"].shape[:1], jnp.int32)
         _, rec = jax.lax.scan(one, (st, prog0), None, length=num_calls)
