@@ -77,6 +77,13 @@ def match(xy, head, pts, tan):
     return idx, dist, offset, err
 
 
+def near_node(xy: np.ndarray, town, margin_m: float = DISC_MARGIN_M) -> np.ndarray:
+    """(n,) bool: the points (n, 2) lie within node radius + `margin_m` of a junction node."""
+    nodes, radius = np.asarray(town.nodes, np.float64), np.asarray(town.node_radius, np.float64)
+    d = np.linalg.norm(np.asarray(xy, np.float64)[:, None] - nodes[None], axis=-1)
+    return np.any(d <= radius + margin_m, axis=1)
+
+
 def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pose (n, 3): whether it is on the open road with a lane matched, its lane offset (m, +
     = right) and the lane's right normal (n, 2)."""
@@ -84,9 +91,7 @@ def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, 
     xy = np.asarray(poses[:, :2], np.float64)
     head = np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], 1).astype(np.float64)
     idx, dist, offset, _ = match(xy, head, pts, tan)
-    nodes, radius = np.asarray(town.nodes, np.float64), np.asarray(town.node_radius, np.float64)
-    d_node = np.linalg.norm(xy[:, None] - nodes[None], axis=-1)
-    ok = (idx >= 0) & (dist <= MATCH_M) & np.all(d_node > radius + DISC_MARGIN_M, axis=1)
+    ok = (idx >= 0) & (dist <= MATCH_M) & ~near_node(xy, town)
     t = tan[np.maximum(idx, 0)]
     return ok, offset, np.stack([t[:, 1], -t[:, 0]], 1)
 
@@ -107,10 +112,7 @@ def junction_windows(poses, drive, step, town, town_names, index, horizon: int,
     for tid, name in enumerate(town_names):
         sel = np.nonzero(tids == tid)[0]
         if len(sel):
-            t = towns_mod.get_town(name)
-            nodes, radius = np.asarray(t.nodes, np.float64), np.asarray(t.node_radius, np.float64)
-            d = np.linalg.norm(poses[sel, None, :2] - nodes[None], axis=-1)
-            near[sel] = np.any(d <= radius + margin_m, axis=1)
+            near[sel] = near_node(poses[sel, :2], towns_mod.get_town(name), margin_m)
     k = np.arange(horizon + 1)
     j = np.minimum(index[:, None] + k[None], n - 1)
     same = (drive[j] == drive[index, None]) & (step[j] - step[index, None] == k[None])
