@@ -46,6 +46,12 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="cars driven at once while collecting")
     p.add_argument("--lateral-noise", type=float, default=0.0, metavar="M",
                    help="noise injection while collecting: std (m) of the expert's sideways route shift")
+    p.add_argument("--lateral-noise-fade", type=float, default=0.0, metavar="M",
+                   help="with --lateral-noise: the shift fades to 0 over M metres before every junction / corner "
+                        "disc and is 0 inside it (ExpertConfig.lateral_noise_fade_m)")
+    p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
+                   help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
+                        "R times as often as the others; checkpoints and log get the suffix _jrR")
     p.add_argument("--batch-size", type=int, default=None,
                    help="training batch size (default: the net's, trainers.DEFAULTS: 256 for the policy)")
     p.add_argument("--init-from", default=None, metavar="DIR",
@@ -78,6 +84,10 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--progress", action="store_true")
     args = p.parse_args(argv)
+    if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
+        p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
+    if args.junction_repeat < 1 or (args.junction_repeat > 1 and args.net != "policy"):
+        p.error("--junction-repeat must be >= 1 and is for --net policy")
 
     import jax
     import numpy as np
@@ -97,7 +107,8 @@ def main(argv=None) -> int:
     preset = get_preset(args.preset)
     towns = list(TOWN_NAMES)
     m = C.collect(args.data, towns, args.frames, preset.env, batch=args.batch, seed=args.seed,
-                  progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise))
+                  progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
+                                           lateral_noise_fade_m=args.lateral_noise_fade))
     log(f"collect: {m['frames']} frames")
     if args.export_checkpoint:
         if args.net != "policy":
@@ -225,7 +236,8 @@ def _run_tag(args) -> str:
     """What tells this run's checkpoints and log from another's on the same data."""
     return (("_warm" if args.init_from else "") + ("_frozen" if args.freeze_context else "")
             + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
-            + (f"_aug{args.augment}x{args.augment_repeat}" if getattr(args, "augment", 0) else ""))
+            + (f"_aug{args.augment}x{args.augment_repeat}" if getattr(args, "augment", 0) else "")
+            + (f"_jr{args.junction_repeat}" if getattr(args, "junction_repeat", 1) > 1 else ""))
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -302,6 +314,22 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         log(f"recovery labels (length {args.recovery_length:g} m): {labels}")
 
     cache: dict = {}  # compiled chunks and, with --freeze-context, the encodings, across the stages
+    repeat = None
+    if args.junction_repeat > 1:
+        import numpy as np
+
+        from vanderer_jax.data import dataset as ds
+        from vanderer_jax.data import recovery
+
+        cfg = preset.policy
+        idx = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
+        near = recovery.junction_windows(train.poses, train.drive, train.step, train.town, train.town_names,
+                                         idx, cfg.horizon)
+        repeat = np.ones(len(train), np.int32)
+        repeat[idx[near]] = args.junction_repeat
+        labels["junction_repeat"] = {"repeat": args.junction_repeat, "windows": int(idx.size),
+                                     "junction_windows": int(near.sum()), "share": round(float(near.mean()), 4)}
+        log(f"junction windows: {labels['junction_repeat']}")
 
     def stage(name, steps, **kw):
         ckpt_path = os.path.join(args.data, f"ckpt_{name}{run_tag}")
@@ -309,7 +337,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
                                   steps=steps, deadline=deadline, ckpt_path=ckpt_path, log_path=log_path,
                                   progress=args.progress, log=log, seed=args.seed, cache=cache,
                                   futures_train=futures.get("train"), futures_val=futures.get("val"),
-                                  freeze_context=args.freeze_context, **kw)
+                                  freeze_context=args.freeze_context, window_repeat=repeat, **kw)
         done = res.info.get("steps", 0) >= steps
         log(f"{name}: step {res.info.get('steps')} of {steps}, loss {res.info.get('final_loss')}, "
             f"val {res.info.get('val_loss')}" + ("" if done else " (stopped by the budget; run again to resume)"))

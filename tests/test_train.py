@@ -225,10 +225,16 @@ def test_frozen_context_trains_the_denoiser_alone(tmp_path):
     r6 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=2, progress=False,
                              futures_train=fut, window_repeat=rep, extra_train=lat_extra)
     assert r6.info["windows"] == idx.size + 8 + 6 and r6.info["extra_windows"] == 6
-    for bad in (rep[:-1], np.zeros(len(train), np.int32)):
-        with pytest.raises(ValueError, match="window_repeat"):
-            tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, tc=TC, steps=1, progress=False,
-                                window_repeat=bad)
+    # the frozen-context trainer repeats them alike (scripts/cpu_train.py --junction-repeat)
+    r7 = tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=2,
+                             progress=False, freeze_context=True, futures_train=fut, window_repeat=rep,
+                             extra_train=extra)
+    assert r7.info["windows"] == idx.size + 8 + 6 and r7.info["extra_windows"] == 6
+    for frozen in (False, True):
+        for bad in (rep[:-1], np.zeros(len(train), np.int32)):
+            with pytest.raises(ValueError, match="window_repeat"):
+                tr.train_policy_net("policy", train, val, lat, lat_val, cfg, ls, init=init, tc=TC, steps=1,
+                                    progress=False, window_repeat=bad, freeze_context=frozen)
 
 
 def test_world_model_trainer_few_steps(synth):

@@ -589,7 +589,7 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
     contexts encoded by `init`'s encoder; "futures": (n, H+1, 3) their label windows; "town": (n,)
     indices into `train.town_names`; optional "repeat": how many times as often each is drawn}.
     `window_repeat` (len(train),) ints >= 1: the window at each frame is drawn that many times as
-    often (e.g. the junction windows, `data.recovery.junction_windows`; full trainer only).
+    often (e.g. the junction windows, `data.recovery.junction_windows`).
     Returns a StageResult."""
     if kind not in ("policy", "nomad"):
         raise ValueError(f"kind must be 'policy' or 'nomad', got {kind!r}")
@@ -600,9 +600,9 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
                              f"policy trainer holds {want!r} (kind 'policy'), got {sorted(extra_train)} for {kind!r}")
     if window_repeat is not None:
         window_repeat = np.asarray(window_repeat)
-        if freeze_context or window_repeat.shape != (len(train),) or not np.all(window_repeat >= 1):
-            raise ValueError(f"window_repeat: (len(train),) = ({len(train)},) ints >= 1 for the full "
-                             f"trainer, got shape {window_repeat.shape}" + (" with freeze_context" if freeze_context else ""))
+        if window_repeat.shape != (len(train),) or not np.all(window_repeat >= 1):
+            raise ValueError(f"window_repeat: (len(train),) = ({len(train)},) ints >= 1, got shape "
+                             f"{window_repeat.shape}")
     tc = tc or DEFAULTS[kind]
     if init is not None and tc is DEFAULTS[kind]:
         tc = dataclasses.replace(tc, lr=tc.lr * FINETUNE_LR_FRAC)
@@ -610,16 +610,15 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
         return _train_denoiser(kind, train, val, obs_train, obs_val, cfg, init=init, town=town, tc=tc,
                                steps=steps, budget_s=budget_s, deadline=deadline, ckpt_path=ckpt_path,
                                log_path=log_path, progress=progress, log=log, cache=cache, resume=resume,
-                               futures_train=futures_train, futures_val=futures_val, extra_train=extra_train)
+                               futures_train=futures_train, futures_val=futures_val, extra_train=extra_train,
+                               window_repeat=window_repeat)
     key = jax.random.PRNGKey(seed)
     if kind == "policy":
         params, lf, sf = policy_task(cfg, latent_shape, key, tc, init=init)
     else:
         params, lf, sf = nomad_task(cfg, key, tc, init=init)
     data, vdata, idx = _window_splits(train, val, obs_train, obs_val, cfg, town, futures_train, futures_val)
-    if window_repeat is not None:
-        idx = np.repeat(idx, window_repeat[idx].astype(np.int64)).astype(np.int32)
-        data = {**data, "index": _dev(idx)}
+    data, idx = _repeat_windows(data, idx, window_repeat)
     if extra_train is not None:
         data, idx = _append_windows(data, idx, train, extra_train, town, futures_train)
     name = kind if town is None else f"{kind}_{town}"
@@ -661,6 +660,14 @@ def _fingerprint(tree) -> str:
     return h.hexdigest()[:16]
 
 
+def _repeat_windows(data: dict, idx: np.ndarray, window_repeat):
+    """The window data with the window at frame i drawn `window_repeat[i]` times (None: once)."""
+    if window_repeat is None:
+        return data, idx
+    idx = np.repeat(idx, window_repeat[idx].astype(np.int64)).astype(np.int32)
+    return {**data, "index": _dev(idx)}, idx
+
+
 def _append_windows(data: dict, idx: np.ndarray, train, extra: dict, town: str | None, futures_train):
     """The window data with `extra`'s windows (of `town`, or all) appended after the frames: one
     row per window for encoded contexts ("features"), its C context rows for "latents" (the window
@@ -688,7 +695,7 @@ def _append_windows(data: dict, idx: np.ndarray, train, extra: dict, town: str |
 
 def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc, steps, budget_s, deadline,
                     ckpt_path, log_path, progress, log, cache, resume, futures_train, futures_val,
-                    extra_train=None):
+                    extra_train=None, window_repeat=None):
     """`train_policy_net` with `init`'s context encoder frozen: every window's context is encoded
     once (`context_features`; kept in `cache` across the per-town fine-tunes, keyed by the encoder's
     weights), and only the denoiser trains, on (encoding, label) pairs. An optimiser step then costs
@@ -714,6 +721,7 @@ def _train_denoiser(kind, train, val, obs_train, obs_val, cfg, *, init, town, tc
     feat_val = features("val", val, obs_val) if val is not None and len(val) else None
     data, vdata, idx = _window_splits(train, val, features("train", train, obs_train), feat_val, cfg, town,
                                       futures_train, futures_val)
+    data, idx = _repeat_windows(data, idx, window_repeat)
     if extra_train is not None:
         data, idx = _append_windows(data, idx, train, extra_train, town, futures_train)
 
