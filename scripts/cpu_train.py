@@ -146,8 +146,9 @@ def main(argv=None) -> int:
                 lat_train, lat_val = z["train"], z["val"]
             log(f"encode: {len(train) + len(val)} latents read from {cache}")
         else:
-            lat_train = ds.encode_latents(vae_params, vcfg, train.frames, chunk=128)
-            lat_val = ds.encode_latents(vae_params, vcfg, val.frames, chunk=128)
+            lat_train = ds.encode_latents(vae_params, vcfg, train.frames, chunk=128, progress=True,
+                                          desc="encode train")
+            lat_val = ds.encode_latents(vae_params, vcfg, val.frames, chunk=128, progress=True, desc="encode val")
             np.savez(cache + ".tmp.npz", train=lat_train, val=lat_val)
             os.replace(cache + ".tmp.npz", cache)
             log(f"encode: {len(train) + len(val)} frames in {time.time() - t:.1f}s (std {np.std(lat_train):.3f})")

@@ -416,12 +416,14 @@ def _encoder(vae_cfg_unscaled):
     return jax.jit(lambda p, x: vae_net.vae_encode(p, vae_cfg_unscaled, x))
 
 
-def encode_latents(vae_params, vae_cfg, frames, chunk: int = 256) -> np.ndarray:
+def encode_latents(vae_params, vae_cfg, frames, chunk: int = 256, progress: bool = False,
+                   desc: str = "encode") -> np.ndarray:
     """Encode all frames once with the frozen VAE -> (N, h, w, c) float32 latents scaled by
     `vae_cfg.scale_factor` (exactly `vae_encode(params, vae_cfg, frames)`).
 
     Fixed-size chunks (the last one padded) and one jitted encoder per unscaled config, so one
-    compile serves every call."""
+    compile serves every call. `progress`: a tqdm bar over the frames (tens of thousands of frames
+    take tens of minutes on a CPU)."""
     frames = np.asarray(frames)
     n = frames.shape[0]
     if n == 0:
@@ -429,12 +431,16 @@ def encode_latents(vae_params, vae_cfg, frames, chunk: int = 256) -> np.ndarray:
     chunk = max(1, min(chunk, n))
     enc = _encoder(dataclasses.replace(vae_cfg, scale_factor=1.0))
     out = []
-    for s in range(0, n, chunk):
-        x = frames[s:s + chunk]
-        pad = chunk - x.shape[0]
-        if pad:
-            x = np.concatenate([x, np.zeros((pad,) + x.shape[1:], x.dtype)])
-        out.append(np.asarray(enc(vae_params, x))[: chunk - pad])
+    from tqdm.auto import tqdm
+
+    with tqdm(total=n, disable=not progress, desc=desc, unit="frame", mininterval=10.0) as bar:
+        for s in range(0, n, chunk):
+            x = frames[s:s + chunk]
+            pad = chunk - x.shape[0]
+            if pad:
+                x = np.concatenate([x, np.zeros((pad,) + x.shape[1:], x.dtype)])
+            out.append(np.asarray(enc(vae_params, x))[: chunk - pad])
+            bar.update(chunk - pad)
     z = np.concatenate(out).astype(np.float32)
     return z * np.float32(vae_cfg.scale_factor) if vae_cfg.scale_factor != 1.0 else z
 
