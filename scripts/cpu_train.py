@@ -11,7 +11,7 @@ for a wall-clock budget, and writes `vanderer_jax/weights/<net>.msgpack` + its J
 schedule spans them), checkpointing every two minutes, so that a run stopped by `--budget-s` or
 killed continues where it was when started again with the same arguments (collection resumes
 too); once the base model is done, each town gets a fine-tune of `--finetune-steps` steps (the
-paper: 20 epochs per town after 100 on all towns), each resumable alike. The weights are written
+paper: 20 epochs per town after 100 on all towns), each resumable alike (`--no-finetune`: none). The weights are written
 when their training is complete (`policy.msgpack`, `policy_<town>.msgpack`):
 
     python scripts/cpu_train.py --net policy --preset cpu --frames 60000 --steps 8500 --budget-s 10000
@@ -40,6 +40,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=8500, help="policy: total optimiser steps of the base model")
     p.add_argument("--finetune-steps", type=int, default=None,
                    help="policy: steps per town fine-tune (default --steps / 25: 20 %% of the base epochs on a fifth of the data)")
+    p.add_argument("--no-finetune", action="store_true",
+                   help="policy: stop once the base model is saved (no per-town fine-tunes)")
     p.add_argument("--preset", default="cpu")
     p.add_argument("--data", default="data/cpu_collect", help="collected data folder (resumable)")
     p.add_argument("--frames", type=int, default=15000)
@@ -86,6 +88,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
+    if args.no_finetune and args.net != "policy":
+        p.error("--no-finetune is for --net policy")
     if args.junction_repeat < 1 or (args.junction_repeat > 1 and args.net != "policy"):
         p.error("--junction-repeat must be >= 1 and is for --net policy")
 
@@ -370,6 +374,9 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
     if not done:
         return 3
     _save(args, "policy", base, preset.policy, preset, m, towns, vae_manifest, warm)
+    if args.no_finetune:
+        tr.plot_curves(log_path, os.path.join(args.weights, "train_curves_policy_cpu.png"))
+        return 0
     ft_steps = args.finetune_steps or max(1, args.steps // 25)
     # the fine-tunes' rate is the net's own base rate's fraction, warm start or not
     ft_tc = dataclasses.replace(tc, lr=(args.lr or tr.DEFAULTS["policy"].lr) * tr.FINETUNE_LR_FRAC, warmup_frac=0.0)
