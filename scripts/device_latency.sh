@@ -28,9 +28,10 @@ run() {  # run TAG MIN_SECONDS_LEFT XLA_FLAGS ARGS...
     --tag "$tag" --out "$OUT_DIR" --params-cache "build/latency_random_${PRESET:-paper}.msgpack" "$@" 2>&1 | grep -v "^WARNING\|^I0000\|^W0000" | tail -30
   echo "== $tag rc=${PIPESTATUS[0]} at $(( $(date +%s) - T0 )) s"
 }
-run default 150 "" --batch 1 --wm-variants f32,bf16,bf16+unroll
-run cmdbuf 120 "$CB" --batch 1 --wm-variants bf16,bf16+unroll
+run default 150 "" --batch 1 --wm-variants f32,bf16
 # batch 1 beside 16 in one process: the 3x target is a ratio, so both come from the same machine
-run batch16 120 "" --batch 1,16 --wm-variants bf16+unroll
-run cmdbuf_b16 90 "$CB" --batch 16 --wm-variants bf16
+run batch16 120 "" --batch 1,16 --wm-variants bf16
+run cmdbuf 120 "$CB" --batch 1,16 --wm-variants bf16
+# last: on one H100 the unrolled rollout had not compiled in the rest of a 440 s call
+run unroll 120 "" --batch 1 --wm-variants bf16+unroll
 ls -la "$OUT_DIR"
