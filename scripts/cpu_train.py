@@ -321,19 +321,11 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
     cache: dict = {}  # compiled chunks and, with --freeze-context, the encodings, across the stages
     repeat = None
     if args.junction_repeat > 1:
-        import numpy as np
-
-        from vanderer_jax.data import dataset as ds
         from vanderer_jax.data import recovery
 
         cfg = preset.policy
-        idx = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
-        near = recovery.junction_windows(train.poses, train.drive, train.step, train.town, train.town_names,
-                                         idx, cfg.horizon)
-        repeat = np.ones(len(train), np.int32)
-        repeat[idx[near]] = args.junction_repeat
-        labels["junction_repeat"] = {"repeat": args.junction_repeat, "windows": int(idx.size),
-                                     "junction_windows": int(near.sum()), "share": round(float(near.mean()), 4)}
+        repeat, labels["junction_repeat"] = recovery.junction_window_repeat(train, cfg.context_frames, cfg.horizon,
+                                                                            args.junction_repeat)
         log(f"junction windows: {labels['junction_repeat']}")
 
     def stage(name, steps, **kw):

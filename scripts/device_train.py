@@ -423,13 +423,7 @@ def main_train(args) -> int:
         reaches a junction disc, 1 elsewhere."""
         from vanderer_jax.data import recovery
 
-        idx = ds.window_index(train.drive, train.step, cfg.context_frames, cfg.horizon)
-        near = recovery.junction_windows(train.poses, train.drive, train.step, train.town,
-                                         train.town_names, idx, cfg.horizon)
-        rep = np.ones(len(train), np.int32)
-        rep[idx[near]] = args.junction_repeat
-        info = {"repeat": args.junction_repeat, "windows": int(idx.size), "junction_windows": int(near.sum()),
-                "share": round(float(near.mean()), 4)}
+        rep, info = recovery.junction_window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat)
         run.manifest["junction_repeat"] = info
         run.write_manifest()
         log(f"junction windows: {info}")

@@ -119,6 +119,20 @@ def junction_windows(poses, drive, step, town, town_names, index, horizon: int,
     return np.any(near[j] & same, axis=1)
 
 
+def junction_window_repeat(data, context_frames: int, horizon: int, repeat: int):
+    """(len(data),) int32 `window_repeat` for the policy trainers: `repeat` at the frames of the
+    ExpertData `data` whose window reaches a junction disc (`junction_windows`), 1 elsewhere; and a
+    dict of the counts for the manifest ({"repeat", "windows", "junction_windows", "share"})."""
+    from vanderer_jax.data import dataset as ds
+
+    idx = ds.window_index(data.drive, data.step, context_frames, horizon)
+    near = junction_windows(data.poses, data.drive, data.step, data.town, data.town_names, idx, horizon)
+    rep = np.ones(len(data), np.int32)
+    rep[idx[near]] = repeat
+    return rep, {"repeat": int(repeat), "windows": int(idx.size), "junction_windows": int(near.sum()),
+                 "share": round(float(near.mean()), 4)}
+
+
 def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
     with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module
