@@ -131,12 +131,13 @@ def plan_clips(pose, plans, boxes, gaps_fn, car_half) -> np.ndarray:
 
 
 def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5.0, ecfg=None, rng=None,
-                       draws: int = 1) -> np.ndarray:
+                       draws: int = 1, arc_tangent_scale: float = 0.9) -> np.ndarray:
     """(E * draws, n_wp, 2) robot-frame waypoints of the expert route through each exit: the
     lane-centre polyline from the approach lane through the junction into the exit, from the
     car's projection on it, every `spacing` m; with `ecfg` (an ExpertConfig with lateral noise)
     shifted sideways as the data collector's noisy routes are (`draws` per exit, the process
-    started from its stationary spread, faded at the nodes if `ecfg` says so)."""
+    started from its stationary spread, faded at the nodes if `ecfg` says so). `arc_tangent_scale`:
+    `towns.route_polyline`'s junction-arc shape."""
     from vanderer_jax.data import expert
     from vanderer_jax.data import planner
     from vanderer_jax.env import towns
@@ -147,7 +148,8 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
     out = []
     for e in state.exit_nodes:
         pl = planner.resample_polyline(np.asarray(towns.route_polyline(
-            town, [state.from_node, state.node, e, *_onward(town, state.node, e)], lane=lane, step=0.5),
+            town, [state.from_node, state.node, e, *_onward(town, state.node, e)], lane=lane, step=0.5,
+            arc_tangent_scale=arc_tangent_scale),
             np.float64), 0.5)
         pl = pl[int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1))):]
         for _ in range(draws if ecfg is not None else 1):

@@ -124,6 +124,21 @@ def test_route_polyline_continuous_and_drivable(town):
         towns.route_polyline(town, [0, 0])
 
 
+def test_arc_tangent_scale_reshapes_only_the_junction_arcs(town):
+    """`arc_tangent_scale` changes the Hermite arc between two lanes and nothing else; its
+    default is the shape the data were collected with (0.9)."""
+    v = next(v for v in range(len(town.nodes)) if len(town.successors(v)) >= 3)
+    a = next(int(a) for a, b in town.lane_edge if b == v)
+    moved = []
+    for b in (w for w in town.successors(v) if w != a):
+        base = towns.route_polyline(town, [a, v, b], step=0.5)
+        np.testing.assert_array_equal(base, towns.route_polyline(town, [a, v, b], step=0.5, arc_tangent_scale=0.9))
+        wide = towns.route_polyline(town, [a, v, b], step=0.5, arc_tangent_scale=1.5)
+        np.testing.assert_allclose(base[[0, -1]], wide[[0, -1]], atol=1e-4)  # same lanes, same ends
+        moved.append(np.linalg.norm(base[:, None] - wide[None], axis=-1).min(1).max())
+    assert max(moved) > 0.1  # a turn's arc moved (a straight one stays the straight line)
+
+
 def test_every_way_through_every_junction_is_clear(town):
     """Each turn `route_polyline` can take through each junction (every lane choice, no U-turns)
     leaves the car's footprint clear of every collidable box, corner curbs included."""

@@ -377,11 +377,12 @@ def _offset(p: np.ndarray, d: float) -> np.ndarray:
     return p + d * right
 
 
-def _hermite(p0, t0, p1, t1, step=1.0) -> np.ndarray:
-    """Cubic Hermite curve from p0 (heading t0) to p1 (heading t1), endpoints included."""
+def _hermite(p0, t0, p1, t1, step=1.0, tangent_scale=0.9) -> np.ndarray:
+    """Cubic Hermite curve from p0 (heading t0) to p1 (heading t1), endpoints included; the end
+    tangents are `tangent_scale` x the chord length (larger: a wider, later turn)."""
     p0, t0, p1, t1 = map(np.asarray, (p0, t0, p1, t1))
     dist = float(np.linalg.norm(p1 - p0))
-    k = max(dist, 1e-3) * 0.9
+    k = max(dist, 1e-3) * tangent_scale
     n = max(3, int(math.ceil(dist * 1.3 / step)) + 1)
     u = np.linspace(0.0, 1.0, n)[:, None]
     h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
@@ -431,12 +432,15 @@ def car_collides(town: Town, x: float, y: float, yaw: float, margin: float = 0.3
     return bool(_obb_overlap(cc, box_corners_2d(col[near])).any())
 
 
-def route_polyline(town: Town, node_path, lane: int = -1, step: float = 1.0) -> np.ndarray:
+def route_polyline(town: Town, node_path, lane: int = -1, step: float = 1.0,
+                   arc_tangent_scale: float = 0.9) -> np.ndarray:
     """Centre line (n, 2) of a route through `node_path`, following lanes and junction arcs.
 
     `lane` picks the lane of each road (0 = leftmost, -1 = rightmost; clamped to what a road
     has). The polyline starts where the first lane leaves node_path[0]'s junction and ends where
-    the last lane enters node_path[-1]'s junction. Points are ~`step` metres apart.
+    the last lane enters node_path[-1]'s junction. Points are ~`step` metres apart. The junction
+    arcs are cubic Hermite curves whose end tangents are `arc_tangent_scale` x their chord
+    (experiments/turn_clearance.py measures what the scale leaves to the corner curbs).
     """
     path = [int(v) for v in node_path]
     if len(path) < 2:
@@ -452,7 +456,8 @@ def route_polyline(town: Town, node_path, lane: int = -1, step: float = 1.0) -> 
         if prev is not None:
             t0 = prev[-1] - prev[-2]
             t1 = pl[1] - pl[0]
-            arc = _hermite(prev[-1], t0 / np.linalg.norm(t0), pl[0], t1 / np.linalg.norm(t1), step)
+            arc = _hermite(prev[-1], t0 / np.linalg.norm(t0), pl[0], t1 / np.linalg.norm(t1), step,
+                           arc_tangent_scale)
             pieces.append(arc[1:-1])
         pieces.append(pl)
         prev = pl
