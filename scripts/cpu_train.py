@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--lateral-noise-fade", type=float, default=0.0, metavar="M",
                    help="with --lateral-noise: the shift fades to 0 over M metres before every junction / corner "
                         "disc and is 0 inside it (ExpertConfig.lateral_noise_fade_m)")
+    p.add_argument("--arc-tangent-scale", type=float, default=0.9, metavar="S",
+                   help="collecting: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; larger = "
+                        "wider turns, more room to the corner curbs; experiments/turn_clearance.py)")
     p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
                    help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
                         "R times as often as the others; checkpoints and log get the suffix _jrR")
@@ -88,6 +91,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
+    if not args.arc_tangent_scale > 0:
+        p.error("--arc-tangent-scale must be > 0")
     if args.no_finetune and args.net != "policy":
         p.error("--no-finetune is for --net policy")
     if args.junction_repeat < 1 or (args.junction_repeat > 1 and args.net != "policy"):
@@ -112,7 +117,8 @@ def main(argv=None) -> int:
     towns = list(TOWN_NAMES)
     m = C.collect(args.data, towns, args.frames, preset.env, batch=args.batch, seed=args.seed,
                   progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
-                                           lateral_noise_fade_m=args.lateral_noise_fade))
+                                           lateral_noise_fade_m=args.lateral_noise_fade,
+                                           arc_tangent_scale=args.arc_tangent_scale))
     log(f"collect: {m['frames']} frames")
     if args.export_checkpoint:
         if args.net != "policy":

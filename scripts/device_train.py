@@ -81,6 +81,9 @@ def parse(argv=None):
     p.add_argument("--lateral-noise-fade", type=float, default=0.0, metavar="M",
                    help="with --lateral-noise: the shift fades to 0 over M metres before every junction / corner "
                         "disc and is 0 inside it (ExpertConfig.lateral_noise_fade_m; 0: noise everywhere)")
+    p.add_argument("--arc-tangent-scale", type=float, default=0.9, metavar="S",
+                   help="collecting: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; larger = "
+                        "wider turns, more room to the corner curbs; experiments/turn_clearance.py)")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="policy: start from DIR/policy.msgpack (e.g. vanderer_jax/weights) at half the peak "
                         "learning rate instead of from a fresh init")
@@ -128,6 +131,8 @@ def parse(argv=None):
         p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
+    if not args.arc_tangent_scale > 0:
+        p.error("--arc-tangent-scale must be > 0")
     if args.init_from and not os.path.exists(os.path.join(args.init_from, "policy.msgpack")):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
@@ -332,7 +337,8 @@ def main_train(args) -> int:
     data_dir = args.data or os.path.join(
         args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}"
                    f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}"
-                   f"{f'_f{args.lateral_noise_fade:g}' if args.lateral_noise_fade else ''}")
+                   f"{f'_f{args.lateral_noise_fade:g}' if args.lateral_noise_fade else ''}"
+                   f"{f'_a{args.arc_tangent_scale:g}' if args.arc_tangent_scale != 0.9 else ''}")
     if "collect" in plan:
         t = time.time()
         b = run.budget("collect", remaining("collect"))
@@ -343,7 +349,8 @@ def main_train(args) -> int:
                         seed=args.seed, chunk_calls=args.chunk_calls, compress=False, deadline=t + b,
                         progress=args.progress, log=log,
                         ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
-                                                 lateral_noise_fade_m=args.lateral_noise_fade))
+                                                 lateral_noise_fade_m=args.lateral_noise_fade,
+                                                 arc_tangent_scale=args.arc_tangent_scale))
         dt = time.time() - t
         run.manifest["stages"]["collect"] = {"s": round(dt, 2), "frames": m["frames"], "drives": m["drives"],
                                              "per_town": m.get("per_town"), "last_run": m.get("last_run"),

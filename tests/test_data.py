@@ -197,6 +197,24 @@ def test_lateral_noise_fades_to_the_lane_centre_at_nodes():
         expert.ExpertConfig(lateral_noise_fade_m=-1.0)
 
 
+def test_arc_tangent_scale_changes_the_expert_route_only_in_junctions():
+    """`ExpertConfig.arc_tangent_scale` reshapes the expert's turns inside the node discs and
+    leaves its lanes as they were: the same route, wider arcs."""
+    town = towns.get_town("town03")
+    g = planner.RoadGraph.from_town(town)
+    pose = town.start_poses(5, 1)[0]
+    nodes, radius = np.asarray(town.nodes), np.asarray(town.node_radius)
+    base = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), expert.ExpertConfig())
+    wide = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), expert.ExpertConfig(arc_tangent_scale=1.5))
+    dense = planner.resample_polyline(base, 0.05)
+    gap = (np.linalg.norm(wide[:, None] - nodes[None], axis=-1) - radius[None]).min(axis=1)
+    off = np.min(np.linalg.norm(wide[:, None] - dense[None], axis=-1), axis=1)
+    assert off[gap > 2.0].max() < 0.05  # on the same lanes outside the junctions
+    assert off[gap < 0].max() > 0.1  # another arc inside them
+    with pytest.raises(ValueError, match="arc_tangent_scale"):
+        expert.ExpertConfig(arc_tangent_scale=0.0)
+
+
 def test_noise_injected_expert_drives_off_the_centre_and_back():
     """The clean expert sits on the lane centres; with lateral noise the car holds off-centre
     offsets of about the noise's size, stays within its bound (+ tracking slack) and collides

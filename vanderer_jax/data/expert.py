@@ -62,10 +62,15 @@ class ExpertConfig:
     # trained on them plans turns up to `lateral_noise_max_m` closer to the corner curbs.
     # 0 = noise everywhere.
     lateral_noise_fade_m: float = 0.0
+    # The junction arcs' shape (`towns.route_polyline`'s `arc_tangent_scale`). 0.9 (the shipped
+    # weights' data) leaves a median 0.36 m between the car and the corner curb in a right turn
+    # and 0.56 m in a left one, against 0.83 m on a straight; 1.5 leaves 0.82 m / 0.72 m
+    # (experiments/turn_clearance.py) and keeps every way through every junction clear.
+    arc_tangent_scale: float = 0.9
 
     def __post_init__(self):
         for n in ("horizon", "waypoint_spacing", "resolution", "min_route", "max_route",
-                  "search_window", "max_deviation", "min_drive", "route_margin"):
+                  "search_window", "max_deviation", "min_drive", "route_margin", "arc_tangent_scale"):
             if not getattr(self, n) > 0:
                 raise ValueError(f"ExpertConfig.{n} must be > 0, got {getattr(self, n)!r}")
         ratio = self.waypoint_spacing / self.resolution
@@ -122,7 +127,8 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
                                 cfg.min_route, cfg.max_route)
     route_fn = getattr(towns_mod, "route_polyline", None)
     if route_fn is not None and hasattr(town, "lane_polylines"):
-        poly = np.asarray(route_fn(town, path, lane=lane, step=1.0), np.float64)
+        poly = np.asarray(route_fn(town, path, lane=lane, step=1.0, arc_tangent_scale=cfg.arc_tangent_scale),
+                          np.float64)
     else:
         poly = planner.centreline_route(graph, path)
     # start at the projection of the car onto the first lane (search its first stretch only)
