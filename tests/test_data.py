@@ -457,6 +457,8 @@ def test_collect_is_resumable_and_deterministic(tmp_path):
     with pytest.raises(ValueError, match="seed"):
         col.collect(part, ["town01"], 10, EnvConfig(image_size=8), batch=4, calls=16, seed=4,
                     env=KinematicEnv(["town01"], EnvConfig(image_size=8)), progress=False)
+    with pytest.raises(ValueError, match="arc_tangent_scale"):  # nor with another expert
+        _collect(part, 400, ecfg=expert.ExpertConfig(arc_tangent_scale=1.5))
 
 
 def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
