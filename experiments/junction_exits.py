@@ -130,6 +130,21 @@ def plan_clips(pose, plans, boxes, gaps_fn, car_half) -> np.ndarray:
     return np.array([(g < 0).any() for g in np.split(gaps, ends[:-1])])
 
 
+def exit_route(state: J.ApproachState, e: int, arc_tangent_scale: float = 0.9) -> np.ndarray:
+    """(n, 2) float64: the lane-centre route from the approach lane through the junction into
+    exit `e` (one node on), every 0.5 m from the car's projection on it."""
+    from vanderer_jax.data import planner
+    from vanderer_jax.env import towns
+
+    town = towns.get_town(state.town)
+    lane = int(town.lane_index[state.lane])
+    node = state.exit_nodes[e]
+    pl = planner.resample_polyline(np.asarray(towns.route_polyline(
+        town, [state.from_node, state.node, node, *_onward(town, state.node, node)], lane=lane, step=0.5,
+        arc_tangent_scale=arc_tangent_scale), np.float64), 0.5)
+    return pl[int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1))):]
+
+
 def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5.0, ecfg=None, rng=None,
                        draws: int = 1, arc_tangent_scale: float = 0.9) -> np.ndarray:
     """(E * draws, n_wp, 2) robot-frame waypoints of the expert route through each exit: the
@@ -143,15 +158,10 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
     from vanderer_jax.env import towns
 
     town = towns.get_town(state.town)
-    lane = int(town.lane_index[state.lane])
     c, s_ = math.cos(float(state.pose[2])), math.sin(float(state.pose[2]))
     out = []
-    for e in state.exit_nodes:
-        pl = planner.resample_polyline(np.asarray(towns.route_polyline(
-            town, [state.from_node, state.node, e, *_onward(town, state.node, e)], lane=lane, step=0.5,
-            arc_tangent_scale=arc_tangent_scale),
-            np.float64), 0.5)
-        pl = pl[int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1))):]
+    for e in range(len(state.exit_nodes)):
+        pl = exit_route(state, e, arc_tangent_scale)
         for _ in range(draws if ecfg is not None else 1):
             q = pl
             if ecfg is not None:

@@ -50,14 +50,7 @@ def parse_args(argv=None):
 def route_poses(state: J.ApproachState, e: int, arc_scale: float) -> np.ndarray:
     """(n, 3) float32 poses every 0.5 m along the clean route through exit e, from the car's
     projection, ROUTE_M long, each with the route's heading."""
-    from vanderer_jax.env import towns
-
-    town = towns.get_town(state.town)
-    lane = int(town.lane_index[state.lane])
-    node = state.exit_nodes[e]
-    pl = np.asarray(towns.route_polyline(town, [state.from_node, state.node, node, *JE._onward(town, state.node, node)],
-                                         lane=lane, step=0.5, arc_tangent_scale=arc_scale), np.float64)
-    pl = pl[int(np.argmin(np.linalg.norm(pl - state.pose[:2], axis=1))):][: int(ROUTE_M / 0.5) + 1]
+    pl = JE.exit_route(state, e, arc_scale)[: int(ROUTE_M / 0.5) + 1]
     d = np.gradient(pl, axis=0)
     return np.concatenate([pl, np.arctan2(d[:, 1], d[:, 0])[:, None]], 1).astype(np.float32)
 

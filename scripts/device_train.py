@@ -338,7 +338,7 @@ def main_train(args) -> int:
         args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}"
                    f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}"
                    f"{f'_f{args.lateral_noise_fade:g}' if args.lateral_noise_fade else ''}"
-                   f"{f'_a{args.arc_tangent_scale:g}' if args.arc_tangent_scale != 0.9 else ''}")
+                   f"{f'_a{args.arc_tangent_scale:g}' if args.arc_tangent_scale != expert.ExpertConfig.arc_tangent_scale else ''}")
     if "collect" in plan:
         t = time.time()
         b = run.budget("collect", remaining("collect"))

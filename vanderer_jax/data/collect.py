@@ -120,12 +120,13 @@ def collect(out: str, towns: list[str], frames: int, env_cfg: EnvConfig, batch: 
                              f"--{k} or use another --out")
     # the expert's settings too (route noise, its fade, the junction arcs): a resumed folder must not
     # mix drives of two experts. A field an older manifest lacks had its default then.
-    defaults = dataclasses.asdict(expert.ExpertConfig())
-    for k, v in settings["expert"].items():
-        was = old.get("expert", {}).get(k, defaults[k])
-        if "expert" in old and was != v:
-            raise ValueError(f"{out} was collected with ExpertConfig.{k}={was!r}, asked for {v!r}; "
-                             "resume with the same expert settings or use another --out")
+    if "expert" in old:
+        defaults = dataclasses.asdict(expert.ExpertConfig())
+        for k, v in settings["expert"].items():
+            was = old["expert"].get(k, defaults[k])
+            if was != v:
+                raise ValueError(f"{out} was collected with ExpertConfig.{k}={was!r}, asked for {v!r}; "
+                                 "resume with the same expert settings or use another --out")
     per_town = int(np.ceil(frames / len(towns)))
 
     def have(t):

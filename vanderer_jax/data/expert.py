@@ -66,7 +66,7 @@ class ExpertConfig:
     # weights' data) leaves a median 0.36 m between the car and the corner curb in a right turn
     # and 0.56 m in a left one, against 0.83 m on a straight; 1.5 leaves 0.82 m / 0.72 m
     # (experiments/turn_clearance.py) and keeps every way through every junction clear.
-    arc_tangent_scale: float = 0.9
+    arc_tangent_scale: float = 0.9  # towns.ARC_TANGENT_SCALE (env.towns is imported lazily here)
 
     def __post_init__(self):
         for n in ("horizon", "waypoint_spacing", "resolution", "min_route", "max_route",

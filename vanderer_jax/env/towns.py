@@ -377,7 +377,11 @@ def _offset(p: np.ndarray, d: float) -> np.ndarray:
     return p + d * right
 
 
-def _hermite(p0, t0, p1, t1, step=1.0, tangent_scale=0.9) -> np.ndarray:
+# The junction arcs' end tangents / chord: the shape every route and the shipped weights' data use.
+ARC_TANGENT_SCALE = 0.9
+
+
+def _hermite(p0, t0, p1, t1, step=1.0, tangent_scale=ARC_TANGENT_SCALE) -> np.ndarray:
     """Cubic Hermite curve from p0 (heading t0) to p1 (heading t1), endpoints included; the end
     tangents are `tangent_scale` x the chord length (larger: a wider, later turn)."""
     p0, t0, p1, t1 = map(np.asarray, (p0, t0, p1, t1))
@@ -433,7 +437,7 @@ def car_collides(town: Town, x: float, y: float, yaw: float, margin: float = 0.3
 
 
 def route_polyline(town: Town, node_path, lane: int = -1, step: float = 1.0,
-                   arc_tangent_scale: float = 0.9) -> np.ndarray:
+                   arc_tangent_scale: float = ARC_TANGENT_SCALE) -> np.ndarray:
     """Centre line (n, 2) of a route through `node_path`, following lanes and junction arcs.
 
     `lane` picks the lane of each road (0 = leftmost, -1 = rightmost; clamped to what a road
