@@ -139,9 +139,11 @@ def test_arc_tangent_scale_reshapes_only_the_junction_arcs(town):
     assert max(moved) > 0.1  # a turn's arc moved (a straight one stays the straight line)
 
 
-def test_every_way_through_every_junction_is_clear(town):
+@pytest.mark.parametrize("arc_tangent_scale", [towns.ARC_TANGENT_SCALE, 1.5])
+def test_every_way_through_every_junction_is_clear(town, arc_tangent_scale):
     """Each turn `route_polyline` can take through each junction (every lane choice, no U-turns)
-    leaves the car's footprint clear of every collidable box, corner curbs included."""
+    leaves the car's footprint clear of every collidable box, corner curbs included; for the
+    shipped data's arc shape and for the wider arcs (1.5) the collector offers."""
     for v in range(len(town.nodes)):
         into = sorted({int(a) for a, b in town.lane_edge if b == v})
         for a in into:
@@ -149,11 +151,12 @@ def test_every_way_through_every_junction_is_clear(town):
                 if b == a:
                     continue
                 for lane in (0, -1):
-                    pl = towns.route_polyline(town, [a, v, b], lane=lane)
+                    pl = towns.route_polyline(town, [a, v, b], lane=lane, arc_tangent_scale=arc_tangent_scale)
                     tg = np.gradient(pl, axis=0)
+                    heading = np.arctan2(tg[:, 1], tg[:, 0])
                     near = np.linalg.norm(pl - town.nodes[v], axis=1) < town.node_radius[v] + 10
-                    for (x, y), (dx, dy) in zip(pl[near], tg[near]):
-                        assert not towns.car_collides(town, x, y, math.atan2(dy, dx), margin=0.0), \
+                    for (x, y), h in zip(pl[near], heading[near]):
+                        assert not towns.car_collides(town, x, y, h, margin=0.0), \
                             (town.name, a, v, b, lane, x, y)
 
 
