@@ -88,7 +88,17 @@ def main(argv=None) -> int:
     p.add_argument("--weights", default=os.path.join(ROOT, "vanderer_jax", "weights"))
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--progress", action="store_true")
+    p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1, metavar="N",
+                   help="run jax on N forced CPU devices (default: one per core). Encoding latents, "
+                        "context features and perturbed views is split over them "
+                        "(distributed.batch_parallel; 1.8x on 2 cores), training runs on the first; "
+                        "ignored if XLA_FLAGS already forces a device count")
     args = p.parse_args(argv)
+    if args.cpu_devices < 1:
+        p.error("--cpu-devices must be >= 1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={args.cpu_devices}".strip()
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
     if not args.arc_tangent_scale > 0:

@@ -140,3 +140,25 @@ def gather(tree):
 def is_writer() -> bool:
     """Only process 0 writes result files in a multi-process job."""
     return jax.process_index() == 0
+
+
+def batch_parallel(fn, n_replicated: int, n_batched: int, devices: Sequence | None = None):
+    """`(call, n_devices)`: `call` is `jax.jit(fn)` with its first `n_replicated` arguments
+    (pytrees: parameters) replicated and the next `n_batched` split along their leading axis over
+    a one-axis mesh of `devices` (default: this process's local devices), its outputs split
+    alike. The batch length must be a multiple of `n_devices` (pad first). One device: plain jit.
+
+    For host-side bulk work over independent rows (encoding a data set): on a CPU,
+    `XLA_FLAGS=--xla_force_host_platform_device_count=<cores>` gives one device per core, and a
+    batch of convolutions, which one device runs on about one core, then uses them all."""
+    mesh = make_mesh(list(jax.local_devices() if devices is None else devices))
+    shardings = (replicated(mesh),) * n_replicated + (batch_sharding(mesh),) * n_batched
+    jitted = jax.jit(fn, in_shardings=shardings, out_shardings=batch_sharding(mesh))
+
+    def call(*args):
+        if len(args) != len(shardings):
+            raise TypeError(f"batch_parallel: expected {len(shardings)} arguments, got {len(args)}")
+        # committed arrays (on one device) are moved to the mesh; placed ones stay where they are
+        return jitted(*(jax.device_put(a, s) for a, s in zip(args, shardings)))
+
+    return call, mesh.size

@@ -410,26 +410,30 @@ def iterate_wm_batches(data: ExpertData, latents, batch_size: int, key, context_
 
 
 @functools.lru_cache(maxsize=None)
-def _encoder(vae_cfg_unscaled):
+def _encoder(vae_cfg_unscaled, devices: tuple):
+    from vanderer_jax import distributed
     from vanderer_jax.nets import vae as vae_net
 
-    return jax.jit(lambda p, x: vae_net.vae_encode(p, vae_cfg_unscaled, x))
+    return distributed.batch_parallel(lambda p, x: vae_net.vae_encode(p, vae_cfg_unscaled, x), 1, 1, devices)
 
 
 def encode_latents(vae_params, vae_cfg, frames, chunk: int = 256, progress: bool = False,
-                   desc: str = "encode") -> np.ndarray:
+                   desc: str = "encode", devices=None) -> np.ndarray:
     """Encode all frames once with the frozen VAE -> (N, h, w, c) float32 latents scaled by
     `vae_cfg.scale_factor` (exactly `vae_encode(params, vae_cfg, frames)`).
 
-    Fixed-size chunks (the last one padded) and one jitted encoder per unscaled config, so one
-    compile serves every call. `progress`: a tqdm bar over the frames (tens of thousands of frames
-    take tens of minutes on a CPU)."""
+    Fixed-size chunks (the last one padded) and one jitted encoder per unscaled config and device
+    set, so one compile serves every call. Each chunk is split over `devices` (default: this
+    process's local devices; `distributed.batch_parallel`), so a CPU process started with one
+    forced device per core encodes on all of them. `progress`: a tqdm bar over the frames (tens
+    of thousands of frames take tens of minutes on a CPU)."""
     frames = np.asarray(frames)
     n = frames.shape[0]
     if n == 0:
         return np.zeros((0,) + tuple(vae_cfg.latent_shape), np.float32)
-    chunk = max(1, min(chunk, n))
-    enc = _encoder(dataclasses.replace(vae_cfg, scale_factor=1.0))
+    enc, n_dev = _encoder(dataclasses.replace(vae_cfg, scale_factor=1.0),
+                          tuple(jax.local_devices() if devices is None else devices))
+    chunk = -(-max(1, min(chunk, n)) // n_dev) * n_dev  # a multiple of the device count
     out = []
     from tqdm.auto import tqdm
 

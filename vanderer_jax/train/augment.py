@@ -26,8 +26,13 @@ def _check(pcfg, context_poses, town_index):
 
 
 def _chunked(fn, consts, args, n: int, chunk: int, progress: bool):
-    """fn(*consts, *chunk of args) over the leading axis of numpy `args`, in padded chunks of one
-    compiled shape."""
+    """fn(*consts, *chunk of args) over the leading axis of numpy `args`, jitted, in padded chunks
+    of one compiled shape, each split over this process's local devices
+    (`distributed.batch_parallel`)."""
+    from vanderer_jax import distributed
+
+    fn, n_dev = distributed.batch_parallel(fn, len(consts), len(args))
+    chunk = -(-chunk // n_dev) * n_dev
     out = None
     it = range(0, n, chunk)
     if progress:
@@ -36,7 +41,7 @@ def _chunked(fn, consts, args, n: int, chunk: int, progress: bool):
         it = tqdm(it, desc="perturbed windows", unit="chunk")
     for a in it:
         i = np.resize(np.arange(a, min(a + chunk, n)), chunk)
-        y = np.asarray(fn(*consts, *[jnp.asarray(x[i]) for x in args]))
+        y = np.asarray(fn(*consts, *[x[i] for x in args]))
         m = min(chunk, n - a)
         if out is None:
             out = np.zeros((n,) + y.shape[1:], np.float32)
@@ -62,8 +67,7 @@ def perturbed_latents(env, vae_params, vae_cfg, pcfg, town_index, context_poses,
     world poses (oldest first) in the env's towns `town_index` (n,); the full trainer's
     `extra_train["latents"]`."""
     poses, towns = _check(pcfg, context_poses, town_index)
-    fn = jax.jit(_render_encode(env, vae_cfg))
-    return _chunked(fn, (vae_params,), (towns, poses), len(poses), chunk, progress)
+    return _chunked(_render_encode(env, vae_cfg), (vae_params,), (towns, poses), len(poses), chunk, progress)
 
 
 def perturbed_features(env, vae_params, vae_cfg, policy_params, pcfg, town_index, context_poses,
@@ -74,5 +78,5 @@ def perturbed_features(env, vae_params, vae_cfg, policy_params, pcfg, town_index
 
     poses, towns = _check(pcfg, context_poses, town_index)
     latents = _render_encode(env, vae_cfg)
-    fn = jax.jit(lambda pv, pp, t, ps: policy.encode_context(pp, pcfg, latents(pv, t, ps)))
+    fn = lambda pv, pp, t, ps: policy.encode_context(pp, pcfg, latents(pv, t, ps))  # noqa: E731
     return _chunked(fn, (vae_params, policy_params), (towns, poses), len(poses), chunk, progress)

@@ -633,18 +633,21 @@ def train_policy_net(kind: str, train: ds.ExpertData, val: ds.ExpertData | None,
 
 def context_features(kind: str, cfg, params, obs, index, chunk: int = 256) -> np.ndarray:
     """(N, D) float32: the encoded context of every window at frames `index` (other rows zero),
-    by `params`' context encoder, `chunk` windows per jitted call."""
-    from vanderer_jax import policy
+    by `params`' context encoder, `chunk` windows per jitted call (gathered on the host, split
+    over this process's local devices: `distributed.batch_parallel`)."""
+    from vanderer_jax import distributed, policy
 
     encode = policy.encode_context if kind == "policy" else policy.encode_context_nomad
-    run = jax.jit(lambda p, o, i: encode(p, cfg, ds._gather_context(o, i, cfg.context_frames)))
+    run, n_dev = distributed.batch_parallel(lambda p, ctx: encode(p, cfg, ctx), 1, 1)
+    chunk = -(-chunk // n_dev) * n_dev
     index = np.asarray(index, np.int32)
-    obs = _dev(obs)
+    obs = np.asarray(obs)
+    offs = np.arange(-(cfg.context_frames - 1), 1)
     out = None
     for a in range(0, index.size, chunk):
         i = index[a:a + chunk]
         pad = np.resize(i, chunk)  # one compiled shape; the repeats are dropped below
-        enc = np.asarray(run(params, obs, _dev(pad)))[: i.size]
+        enc = np.asarray(run(params, obs[pad[:, None] + offs]))[: i.size]  # context (B, C, ...) oldest first
         if out is None:
             out = np.zeros((len(obs), enc.shape[-1]), np.float32)
         out[i] = enc
