@@ -11,7 +11,6 @@ encoder (`perturbed_features`, for `freeze_context=True` and `extra_train={"feat
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 
