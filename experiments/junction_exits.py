@@ -62,6 +62,7 @@ STRAIGHT_DEG = 35.0
 SAMPLERS = ("dp_ddim", "dp_ddpm", "nomad")
 LABEL = {"dp_ddim": "our DP, DDIM (default)", "dp_ddpm": "our DP, literal DDPM", "nomad": "NoMaD (DDPM)",
          "expert": "expert route rule"}
+LABEL.update({k + "_route": v + ", by route" for k, v in list(LABEL.items()) if k != "expert"})
 
 
 def parse_args(argv=None):
@@ -174,6 +175,28 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
             d = q[idx] - state.pose[:2]
             out.append(np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1))
     return np.asarray(out)
+
+
+ROUTE_TOL_M = 3.5  # a plan end farther than this from every exit's route follows none of them
+ROUTE_MARGIN_M = 0.5  # nearer than this to a second route too: still where the routes share a lane
+
+
+def route_exits(state: J.ApproachState, world_xy, routes=None) -> np.ndarray:
+    """(N,) the exit whose lane-centre route (`exit_route`) each world point (N, 2) lies nearest
+    to, or -1: farther than ROUTE_TOL_M from every route, or within ROUTE_MARGIN_M of the nearest
+    two (the approach they share). Unlike `J.classify_exit`, this names the exit of a plan that
+    ends mid-turn inside the junction disc: in big junctions (town05) a plan of 8 call poses, like
+    its labels, often does not leave the disc in a turn."""
+    if routes is None:
+        routes = [exit_route(state, e) for e in range(len(state.exit_nodes))]
+    pts = np.asarray(world_xy, np.float64).reshape(-1, 2)
+    d = np.stack([np.linalg.norm(pts[:, None] - r[None], axis=-1).min(1) for r in routes], 1)  # (N, E)
+    order = np.sort(d, axis=1)
+    best = np.argmin(d, axis=1)
+    ok = order[:, 0] <= ROUTE_TOL_M
+    if d.shape[1] > 1:
+        ok &= order[:, 1] - order[:, 0] >= ROUTE_MARGIN_M
+    return np.where(ok, best, -1).astype(np.int64)
 
 
 def _onward(town, a: int, b: int) -> list[int]:
@@ -353,6 +376,12 @@ def markdown(rows, towns, args, info) -> str:
              f"rule from the same lane ({args.routes} routes per state). 'offered': each class's share of the exits "
              f"the states have (a uniform choice).", "",
              *share_table(rows, towns, (*SAMPLERS, "expert")),
+             "", f"The same plans by the exit route their final waypoint lies nearest to (`route_exits`: within "
+             f"{ROUTE_TOL_M:g} m of it and {ROUTE_MARGIN_M:g} m nearer than to any other; 'unclassified': near none, or "
+             f"still on the approach the routes share). This also names the exit of a plan that ends mid-turn in "
+             f"the junction disc.", "",
+             *share_table(rows, towns, tuple(k for k in (*(n + "_route" for n in SAMPLERS), "expert")
+                                             if rows and k in rows[0])),
              "", "Curb clips: share of plans whose footprint along the whole plan overlaps a curb (module "
              "docstring); the expert's is its clean route through each exit, weighted by its exit shares.", "",
              *clip_table(rows, towns),
@@ -425,8 +454,15 @@ def main(argv=None):
             cls = [exit_class(st, e) for e in range(len(st.exit_nodes))]
             row = {"town": town, "lane": st.lane, "node": st.node, "dist": st.dist, "exit_classes": cls,
                    "offered": {c: cls.count(c) / len(cls) for c in CLASSES}}
+            routes = [exit_route(st, e) for e in range(len(st.exit_nodes))]
             for name in SAMPLERS:
-                lab = J.classify_exits(st, J.robot_to_world(st.pose, np.asarray(out[name])[:, -1]))
+                ends = J.robot_to_world(st.pose, np.asarray(out[name])[:, -1])
+                lab = J.classify_exits(st, ends)
+                by_route = route_exits(st, ends, routes)
+                row[name + "_route"] = {c: float(sum(cls[e] == c for e in by_route if e >= 0)) / args.samples
+                                        for c in CLASSES}
+                row[name + "_route"]["unclassified"] = float(np.mean(by_route < 0))
+                row[name + "_route_labels"] = by_route.tolist()
                 row[name + "_clip"] = float(plan_clips(st.pose, out[name], boxes, gaps_fn, env._car_half).mean())
                 row[name] = {c: float(sum(cls[e] == c for e in lab if e >= 0)) / args.samples for c in CLASSES}
                 row[name]["unclassified"] = float(np.mean(lab < 0))

@@ -325,3 +325,28 @@ def test_plan_clips_and_clean_expert_routes():
             out.append(JE.plan_clips(st.pose, p, boxes, gaps, half).mean())
     assert max(clean) == 0.0
     assert np.mean(noisy) > np.mean(faded) + 0.05
+
+
+def test_route_exits_names_the_exit_of_a_plan_that_ends_mid_turn():
+    """`route_exits`: a point on exit e's route inside the junction disc, past where the routes
+    part, is exit e (the disc rule, `classify_exit`, leaves it unclassified); a point on the
+    shared approach and one far from every route are unclassified."""
+    import _junctions as J
+    import junction_exits as JE
+
+    named = 0
+    for st in J.approach_states("town05", 8, 0):
+        routes = [JE.exit_route(st, e) for e in range(len(st.exit_nodes))]
+        assert JE.route_exits(st, st.pose[None, :2], routes).tolist() == [-1]  # the car: on every route
+        far = st.node_xy + 4 * JE.ROUTE_TOL_M + st.node_radius * np.array([1.0, 1.0])
+        assert JE.route_exits(st, far[None], routes).tolist() == [-1]
+        for e, r in enumerate(routes):
+            inside = r[np.linalg.norm(r - st.node_xy, axis=1) < st.node_radius - 1.0]
+            apart = [p for p in inside if min(np.linalg.norm(q - p, axis=1).min()
+                                               for k, q in enumerate(routes) if k != e) > 2 * JE.ROUTE_MARGIN_M]
+            if apart:
+                p = apart[-1]
+                assert J.classify_exit(st, p) == -1
+                assert JE.route_exits(st, p[None], routes).tolist() == [e]
+                named += 1
+    assert named >= 8
