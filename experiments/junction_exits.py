@@ -376,10 +376,11 @@ def markdown(rows, towns, args, info) -> str:
              f"rule from the same lane ({args.routes} routes per state). 'offered': each class's share of the exits "
              f"the states have (a uniform choice).", "",
              *share_table(rows, towns, (*SAMPLERS, "expert")),
-             "", f"The same plans by the exit route their final waypoint lies nearest to (`route_exits`: within "
-             f"{ROUTE_TOL_M:g} m of it and {ROUTE_MARGIN_M:g} m nearer than to any other; 'unclassified': near none, or "
-             f"still on the approach the routes share). This also names the exit of a plan that ends mid-turn in "
-             f"the junction disc.", "",
+             "", f"The same plans, those that the rule above leaves unclassified named by the exit route their final "
+             f"waypoint lies nearest to (`route_exits`: within {ROUTE_TOL_M:g} m of it and {ROUTE_MARGIN_M:g} m nearer "
+             f"than to any other; 'unclassified': near none, or still on the approach the routes share). This names "
+             f"the exit of a plan that ends mid-turn in the junction disc, as the expert's own 8-waypoint plans often "
+             f"do in town05's big junctions.", "",
              *share_table(rows, towns, tuple(k for k in (*(n + "_route" for n in SAMPLERS), "expert")
                                              if rows and k in rows[0])),
              "", "Curb clips: share of plans whose footprint along the whole plan overlaps a curb (module "
@@ -458,7 +459,7 @@ def main(argv=None):
             for name in SAMPLERS:
                 ends = J.robot_to_world(st.pose, np.asarray(out[name])[:, -1])
                 lab = J.classify_exits(st, ends)
-                by_route = route_exits(st, ends, routes)
+                by_route = np.where(lab >= 0, lab, route_exits(st, ends, routes))  # still in the junction: its route
                 row[name + "_route"] = {c: float(sum(cls[e] == c for e in by_route if e >= 0)) / args.samples
                                         for c in CLASSES}
                 row[name + "_route"]["unclassified"] = float(np.mean(by_route < 0))
