@@ -17,6 +17,9 @@ approach lane: a shortest route to a random goal 60-300 m away), over 400 routes
 Per town and pooled: the share of plans that end in a left / straight / right exit (unclassified
 plans, still in the junction or back the way they came, counted apart), normalised by what each
 state offers (share of left exits among the exits present, etc.), and the same for the expert.
+A second table names the plans that end still inside the junction disc (mid-turn, as the expert's
+own 8-waypoint plans often do in big junctions) by the exit route they lie nearest to
+(`route_exits`).
 
 If both samplers over the same net are biased alike, the bias is in the net (training, context or
 data), not in the sampling.
