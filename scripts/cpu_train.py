@@ -91,8 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1, metavar="N",
                    help="run jax on N forced CPU devices (default: one per core). Encoding latents, "
                         "context features and perturbed views is split over them "
-                        "(distributed.batch_parallel; 1.8x on 2 cores), training runs on the first; "
-                        "ignored if XLA_FLAGS already forces a device count")
+                        "(distributed.batch_parallel; 1.6x on 2 cores), training runs on the first; "
+                        "ignored if XLA_FLAGS already forces a device count or jax is already imported")
     args = p.parse_args(argv)
     if args.cpu_devices < 1:
         p.error("--cpu-devices must be >= 1")

@@ -99,9 +99,13 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def padded_size(n: int, mesh: Mesh) -> int:
-    d = mesh.size
+def round_up(n: int, d: int) -> int:
+    """The smallest multiple of `d` that is >= `n`."""
     return -(-n // d) * d
+
+
+def padded_size(n: int, mesh: Mesh) -> int:
+    return round_up(n, mesh.size)
 
 
 def pad_batch(x: np.ndarray, size: int) -> np.ndarray:

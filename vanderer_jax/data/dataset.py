@@ -311,7 +311,7 @@ def policy_actions(poses_window, pcfg):
 
 
 def _gather_context(obs, i, context_frames: int):
-    offs = jnp.arange(-(context_frames - 1), 1)
+    offs = np.arange(-(context_frames - 1), 1)  # numpy: host arrays stay on the host, traced ones traced
     return obs[i[:, None] + offs]  # (B, C, ...)
 
 
@@ -427,13 +427,15 @@ def encode_latents(vae_params, vae_cfg, frames, chunk: int = 256, progress: bool
     process's local devices; `distributed.batch_parallel`), so a CPU process started with one
     forced device per core encodes on all of them. `progress`: a tqdm bar over the frames (tens
     of thousands of frames take tens of minutes on a CPU)."""
+    from vanderer_jax import distributed
+
     frames = np.asarray(frames)
     n = frames.shape[0]
     if n == 0:
         return np.zeros((0,) + tuple(vae_cfg.latent_shape), np.float32)
     enc, n_dev = _encoder(dataclasses.replace(vae_cfg, scale_factor=1.0),
                           tuple(jax.local_devices() if devices is None else devices))
-    chunk = -(-max(1, min(chunk, n)) // n_dev) * n_dev  # a multiple of the device count
+    chunk = distributed.round_up(max(1, min(chunk, n)), n_dev)
     out = []
     from tqdm.auto import tqdm
 

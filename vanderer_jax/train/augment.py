@@ -31,7 +31,7 @@ def _chunked(fn, consts, args, n: int, chunk: int, progress: bool):
     from vanderer_jax import distributed
 
     fn, n_dev = distributed.batch_parallel(fn, len(consts), len(args))
-    chunk = -(-chunk // n_dev) * n_dev
+    chunk = distributed.round_up(chunk, n_dev)
     out = None
     it = range(0, n, chunk)
     if progress:

@@ -639,15 +639,14 @@ def context_features(kind: str, cfg, params, obs, index, chunk: int = 256) -> np
 
     encode = policy.encode_context if kind == "policy" else policy.encode_context_nomad
     run, n_dev = distributed.batch_parallel(lambda p, ctx: encode(p, cfg, ctx), 1, 1)
-    chunk = -(-chunk // n_dev) * n_dev
+    chunk = distributed.round_up(chunk, n_dev)
     index = np.asarray(index, np.int32)
     obs = np.asarray(obs)
-    offs = np.arange(-(cfg.context_frames - 1), 1)
     out = None
     for a in range(0, index.size, chunk):
         i = index[a:a + chunk]
         pad = np.resize(i, chunk)  # one compiled shape; the repeats are dropped below
-        enc = np.asarray(run(params, obs[pad[:, None] + offs]))[: i.size]  # context (B, C, ...) oldest first
+        enc = np.asarray(run(params, ds._gather_context(obs, pad, cfg.context_frames)))[: i.size]
         if out is None:
             out = np.zeros((len(obs), enc.shape[-1]), np.float32)
         out[i] = enc
