@@ -121,15 +121,20 @@ def curb_boxes(town_name: str) -> np.ndarray:
     return boxes[kind == towns.KIND_SIDEWALK]
 
 
-def plan_clips(pose, plans, boxes, gaps_fn, car_half) -> np.ndarray:
-    """(n,) bool: plan k's footprint (robot-frame waypoints (n, H, 2) from `pose`) overlaps a box."""
+def plan_clips(pose, plans, boxes, gaps_fn, car_half, n_exec: int | None = None) -> np.ndarray:
+    """(n,) bool: plan k's footprint (robot-frame waypoints (n, H, 2) from `pose`; its first
+    `n_exec` waypoints, default all) overlaps a box."""
     from collisions import plan_poses
 
     near = boxes[np.hypot(*(boxes[:, :2] - np.asarray(pose[:2])).T) < 60.0]
     if not len(near):
         return np.zeros(len(plans), bool)
-    fps = [plan_poses(np.asarray(pose, np.float64), np.asarray(p, np.float64), len(p)) for p in plans]
-    gaps = np.asarray(gaps_fn(np.concatenate(fps), car_half, near)).min(axis=1)
+    fps = [plan_poses(np.asarray(pose, np.float64), np.asarray(p, np.float64), n_exec or len(p)) for p in plans]
+    fp = np.concatenate(fps)
+    n = len(fp)  # padded to a multiple of 512 poses (and boxes to 64), so gaps_fn compiles a few shapes
+    fp = np.concatenate([fp, np.repeat(fp[:1], -n % 512, axis=0)])
+    near = np.concatenate([near, np.repeat(near[:1], -len(near) % 64, axis=0)])
+    gaps = np.asarray(gaps_fn(fp, car_half, near)).min(axis=1)[:n]
     ends = np.cumsum([len(f) for f in fps])
     return np.array([(g < 0).any() for g in np.split(gaps, ends[:-1])])
 

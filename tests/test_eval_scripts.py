@@ -350,3 +350,32 @@ def test_route_exits_names_the_exit_of_a_plan_that_ends_mid_turn():
                 assert JE.route_exits(st, p[None], routes).tolist() == [e]
                 named += 1
     assert named >= 8
+
+
+def test_turn_clips_states_lie_on_the_expert_route_and_the_clip_test_sees_a_plan_into_the_curb():
+    """`turn_clips.turn_states`: the car and its context poses lie on the lane-centre route 4.5 m
+    apart, the expert's label there clears every curb over its whole 8 waypoints, and the same
+    label pushed 8 m to the right clips a curb within its executed part on the approach."""
+    import _junctions as J
+    import junction_exits as JE
+    import turn_clips as TC
+    from collisions import box_gaps_fn
+    from vanderer_jax.env.mjcf import CAR_HALF
+
+    car_half = np.asarray(CAR_HALF[:2], np.float32)
+    gaps_fn = box_gaps_fn()
+    states = TC.turn_states("town01", 12, 0, 15.0, 10.0)
+    assert len(states) == 12 and {s["where"] for s in states} >= {"before", "in"}
+    boxes = JE.curb_boxes("town01")
+    pushed = []
+    for s in states:
+        poses = s["poses"]
+        steps = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1)
+        assert np.all(steps > 3.0) and np.all(steps <= J.CALL_SPACING_M + 1e-3)  # chords of a 4.5 m arc
+        assert -15.0 - 1e-3 <= s["to_node_m"] <= 10.0 + 1e-3
+        pose = poses[-1]
+        assert not JE.plan_clips(pose, s["label"][None], boxes, gaps_fn, car_half)[0]
+        if s["where"] == "before":
+            off = s["label"] - np.array([0.0, 8.0])
+            pushed.append(JE.plan_clips(pose, off[None], boxes, gaps_fn, car_half, 2)[0])
+    assert pushed and np.mean(pushed) >= 0.8
