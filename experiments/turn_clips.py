@@ -85,7 +85,7 @@ def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
     the car's distance to the node uniform in [-before, after] along the route. Each is a dict:
     town, lane, node, exit, turn (its class), where (before / in / past the junction disc),
     to_node_m, `poses` (4, 3) world [x, y, yaw] oldest first, `label` (8, 2) the expert's
-    waypoints in the car's frame."""
+    waypoints in the car's frame, `route` (n, 2) the world route from 5 m behind the car on."""
     from junction_exits import exit_class, exit_route
     from vanderer_jax.env import towns
 
@@ -113,9 +113,26 @@ def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
         label = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1)
         dist_node = float(np.linalg.norm(pose[:2] - st.node_xy))
         where = "in" if dist_node <= st.node_radius else ("before" if s_car < s_node else "past")
+        ahead = route[max(i0 - 10, 0): i0 + int(60 / ROUTE_STEP_M)]  # the route from 5 m behind to 60 m ahead
         out.append(dict(town=town_name, lane=st.lane, node=st.node, exit=e, turn=exit_class(st, e),
-                        where=where, to_node_m=float(s_car - s_node), poses=poses, label=label, index=k))
+                        where=where, to_node_m=float(s_car - s_node), poses=poses, label=label, route=ahead,
+                        index=k))
     return out
+
+
+def route_offset(route, xy) -> np.ndarray:
+    """(n,) signed distance (m, + = left) of world points (n, 2) from the polyline `route` (m, 2),
+    against its nearest segment: how far a plan's waypoint lies beside the expert's path,
+    whatever the spacing of the plan's waypoints along it."""
+    a, b = route[:-1], route[1:]
+    ab = b - a
+    t = np.clip(np.einsum("nmk,mk->nm", xy[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    foot = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(xy[:, None] - foot, axis=-1)
+    j = np.argmin(d, axis=1)
+    r = xy - foot[np.arange(len(xy)), j]
+    side = np.sign(ab[j, 0] * r[:, 1] - ab[j, 1] * r[:, 0])
+    return side * d[np.arange(len(xy)), j]
 
 
 def shares(rows, key, pred=lambda r: True):
@@ -140,6 +157,19 @@ def table(rows, towns, key_suffix, group) -> list[str]:
     return lines
 
 
+def inside_table(rows, towns) -> list[str]:
+    lines = ["| town | turn | states | " + " | ".join(LABEL[w] for w in SAMPLERS) + " |", "|" + "---|" * (3 + len(SAMPLERS))]
+    for t in (*towns, "pooled"):
+        for v in ("left", "right"):
+            def pred(r, t=t, v=v):
+                return (t == "pooled" or r["town"] == t) and r["turn"] == v and r["where"] == "in"
+            n = shares(rows, "dp_ddim_inside_m", pred)[1]
+            if n:
+                lines.append(f"| {t} | {v} | {n} | "
+                             + " | ".join(f"{shares(rows, w + '_inside_m', pred)[0]:+.2f}" for w in SAMPLERS) + " |")
+    return lines
+
+
 def markdown(rows, towns, args, info) -> str:
     n_exec = info["exec_waypoints"]
     return "\n".join([
@@ -155,6 +185,10 @@ def markdown(rows, towns, args, info) -> str:
         "## Executed part, by where the car is (before the junction disc, in it, past it)", "",
         *table(rows, towns, "_exec", "where"), "",
         "## Whole plan (8 waypoints), by the exit's turn", "", *table(rows, towns, "_whole", "turn"), "",
+        "## How far the plans turn: the 2nd waypoint's mean distance beside the expert's route (m)", "",
+        "Towards the inside of the turn (+: the plan turns more than the route, -: less, wider); left and "
+        "right turns, the car in the junction disc.", "",
+        *inside_table(rows, towns), "",
         f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""])
 
 
@@ -199,12 +233,15 @@ def main(argv=None):
             if not rows:
                 compile_s = time.time() - t1
             pose = st["poses"][-1]
-            row = {k: v for k, v in st.items() if k not in ("poses", "label")}
+            row = {k: v for k, v in st.items() if k not in ("poses", "label", "route")}
             row["pose"] = pose.tolist()
             plans = {**{w: np.asarray(out[w]) for w in SAMPLERS}, "expert": st["label"][None]}
+            inside = {"left": 1.0, "right": -1.0}.get(st["turn"], 0.0)
             for w, p in plans.items():
                 row[w + "_exec"] = float(plan_clips(pose, p, boxes, gaps_fn, env._car_half, n_exec).mean())
                 row[w + "_whole"] = float(plan_clips(pose, p, boxes, gaps_fn, env._car_half).mean())
+                # + : the plan's 2nd waypoint lies inside the route's turn (turns more), - : wider
+                row[w + "_inside_m"] = float(np.mean(route_offset(st["route"], J.robot_to_world(pose, p[:, 1]))) * inside)
             rows.append(row)
             bar.update(1)
     bar.close()

@@ -57,6 +57,10 @@ def main(argv=None) -> int:
     p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
                    help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
                         "R times as often as the others; checkpoints and log get the suffix _jrR")
+    p.add_argument("--turn-repeat", type=int, default=1, metavar="R",
+                   help="policy: draw the windows whose label turns by >= 30 degrees (data/recovery.turn_windows) "
+                        "R times as often (the larger of this and --junction-repeat where both apply); "
+                        "checkpoints and log get the suffix _trR")
     p.add_argument("--batch-size", type=int, default=None,
                    help="training batch size (default: the net's, trainers.DEFAULTS: 256 for the policy)")
     p.add_argument("--init-from", default=None, metavar="DIR",
@@ -107,6 +111,8 @@ def main(argv=None) -> int:
         p.error("--no-finetune is for --net policy")
     if args.junction_repeat < 1 or (args.junction_repeat > 1 and args.net != "policy"):
         p.error("--junction-repeat must be >= 1 and is for --net policy")
+    if args.turn_repeat < 1 or (args.turn_repeat > 1 and args.net != "policy"):
+        p.error("--turn-repeat must be >= 1 and is for --net policy")
 
     import jax
     import numpy as np
@@ -258,7 +264,8 @@ def _run_tag(args) -> str:
     return (("_warm" if args.init_from else "") + ("_frozen" if args.freeze_context else "")
             + (f"_rec{args.recovery_length:g}" if args.recovery_length else "")
             + (f"_aug{args.augment}x{args.augment_repeat}" if getattr(args, "augment", 0) else "")
-            + (f"_jr{args.junction_repeat}" if getattr(args, "junction_repeat", 1) > 1 else ""))
+            + (f"_jr{args.junction_repeat}" if getattr(args, "junction_repeat", 1) > 1 else "")
+            + (f"_tr{args.turn_repeat}" if getattr(args, "turn_repeat", 1) > 1 else ""))
 
 
 def _save(args, name, res, net_cfg, preset, m, towns, vae_manifest, extra=None) -> str:
@@ -336,13 +343,18 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
 
     cache: dict = {}  # compiled chunks and, with --freeze-context, the encodings, across the stages
     repeat = None
-    if args.junction_repeat > 1:
+    if args.junction_repeat > 1 or args.turn_repeat > 1:
         from vanderer_jax.data import recovery
 
         cfg = preset.policy
-        repeat, labels["junction_repeat"] = recovery.junction_window_repeat(train, cfg.context_frames, cfg.horizon,
-                                                                            args.junction_repeat)
-        log(f"junction windows: {labels['junction_repeat']}")
+        repeat, info = recovery.window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat,
+                                              args.turn_repeat)
+        if args.junction_repeat > 1:
+            labels["junction_repeat"] = {k: info[k] for k in ("repeat", "windows", "junction_windows", "share")}
+        if args.turn_repeat > 1:
+            labels["turn_repeat"] = {k: info[k] for k in ("turn_repeat", "windows", "turn_windows", "turn_share",
+                                                          "turn_deg")}
+        log(f"repeated windows: {info}")
 
     def stage(name, steps, **kw):
         ckpt_path = os.path.join(args.data, f"ckpt_{name}{run_tag}")

@@ -126,6 +126,9 @@ def parse(argv=None):
     p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
                    help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
                         "R times as often as the others")
+    p.add_argument("--turn-repeat", type=int, default=1, metavar="R",
+                   help="policy: draw the windows whose label turns by >= 30 degrees (data/recovery.turn_windows) "
+                        "R times as often (the larger of this and --junction-repeat where both apply)")
     args = p.parse_args(argv)
     if args.augment and not args.recovery_length:
         p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
@@ -137,8 +140,8 @@ def parse(argv=None):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
         p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
-    if args.junction_repeat < 1:
-        p.error("--junction-repeat must be >= 1")
+    if args.junction_repeat < 1 or args.turn_repeat < 1:
+        p.error("--junction-repeat and --turn-repeat must be >= 1")
     return args
 
 
@@ -425,15 +428,20 @@ def main_train(args) -> int:
         log(f"augment: {info}")
         return {"latents": lat, "futures": fut, "town": town, "repeat": args.augment_repeat}
 
-    def junction_repeat(cfg) -> np.ndarray:
-        """--junction-repeat as train_policy_net's window_repeat: R at the frames whose window
-        reaches a junction disc, 1 elsewhere."""
+    def window_repeat(cfg) -> np.ndarray:
+        """--junction-repeat / --turn-repeat as train_policy_net's window_repeat: R at the frames
+        whose window reaches a junction disc (or whose label turns), 1 elsewhere."""
         from vanderer_jax.data import recovery
 
-        rep, info = recovery.junction_window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat)
-        run.manifest["junction_repeat"] = info
+        rep, info = recovery.window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat,
+                                           args.turn_repeat)
+        if args.junction_repeat > 1:
+            run.manifest["junction_repeat"] = {k: info[k] for k in ("repeat", "windows", "junction_windows", "share")}
+        if args.turn_repeat > 1:
+            run.manifest["turn_repeat"] = {k: info[k] for k in ("turn_repeat", "windows", "turn_windows",
+                                                                "turn_share", "turn_deg")}
         run.write_manifest()
-        log(f"junction windows: {info}")
+        log(f"repeated windows: {info}")
         return rep
 
     def common(kind, cfg, info, stored_val=None, extra=None):
@@ -445,6 +453,8 @@ def main_train(args) -> int:
             extra = {"init_from": run.manifest.get("init_from"), **(extra or {})}
         if kind == "policy" and args.junction_repeat > 1:
             extra = {"junction_repeat": run.manifest.get("junction_repeat"), **(extra or {})}
+        if kind == "policy" and args.turn_repeat > 1:
+            extra = {"turn_repeat": run.manifest.get("turn_repeat"), **(extra or {})}
         return {"net": kind, "config": config_dict(cfg), "preset": preset.name, "data_hash": dm["content_hash"],
                 "town_hash": run.manifest["town_hash"], "device": dev, "store_dtype": args.store_dtype,
                 "val_loss_stored": stored_val, **info, **(extra or {})}
@@ -522,8 +532,8 @@ def main_train(args) -> int:
         fut = recovery_labels(cfg.horizon)
         if kind == "policy" and args.augment:
             fut = {**fut, "extra_train": perturbed(cfg)}
-        if kind == "policy" and args.junction_repeat > 1:
-            fut = {**fut, "window_repeat": junction_repeat(cfg)}
+        if kind == "policy" and (args.junction_repeat > 1 or args.turn_repeat > 1):
+            fut = {**fut, "window_repeat": window_repeat(cfg)}
         init, tc_k = None, tc_for(kind)
         if kind == "policy" and args.init_from:
             init, init_man = warm_start_policy(preset, args.init_from)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import types
 
 import jax
 import jax.numpy as jnp
@@ -541,6 +542,36 @@ def test_junction_windows_are_those_that_reach_a_node_disc():
     # with horizon 9 drive 2's frame 1 reaches the node too, its frame 0 does not
     got9 = recovery.junction_windows(poses, drive, step, tid, ("town01",), np.array([16, 15]), 9)
     np.testing.assert_array_equal(got9, [True, False])
+
+
+def test_turn_windows_are_those_whose_label_turns_and_window_repeat_takes_the_larger_repeat():
+    """One drive straight along +x for 10 calls, then its heading turns left 15 degrees a call
+    (wrapping past 180 degrees), and a second drive that stops before a window's end. A window
+    turns when its last label pose's heading differs by >= 30 degrees from its own, either way
+    round the circle; one that runs into the next drive never does. `window_repeat` gives turning
+    windows the turn repeat, and the larger one where a junction repeat applies too."""
+    from vanderer_jax.data import recovery
+
+    yaw = np.concatenate([np.zeros(10), np.radians(15.0) * np.arange(1, 21), np.zeros(5)])
+    yaw = np.angle(np.exp(1j * yaw))
+    poses = np.stack([np.arange(35.0), np.zeros(35), yaw], 1).astype(np.float32)
+    drive = np.repeat([0, 1], [30, 5]).astype(np.int64)
+    step = np.concatenate([np.arange(30), np.arange(5)]).astype(np.int32)
+    got = recovery.turn_windows(poses, drive, step, np.arange(35), 4)
+    dyaw = np.degrees(np.abs(np.angle(np.exp(1j * (np.r_[yaw, np.zeros(4)][4:39] - yaw)))))
+    want = (dyaw >= 30.0 - 1e-4) & (np.arange(35) + 4 < 30)
+    np.testing.assert_array_equal(got, want)
+    assert not got[:7].any() and got[7:26].all()  # the first turning window ends 2 calls into the turn
+    assert got[20]  # 15 x 11..15 degrees: the heading wraps past 180 degrees inside this window
+
+    data = types.SimpleNamespace(poses=poses, drive=drive, step=step, town=np.zeros(35, np.int32),
+                                 town_names=("town01",))
+    idx = ds.window_index(drive, step, 1, 4)
+    rep, info = recovery.window_repeat(data, 1, 4, junction_repeat=1, turn_repeat=3)
+    assert set(np.unique(rep)) == {1, 3} and info["turn_windows"] == int(got[idx].sum())
+    np.testing.assert_array_equal(rep[idx] == 3, got[idx])
+    with pytest.raises(ValueError):
+        recovery.window_repeat(data, 1, 4, turn_repeat=0)
 
 
 def test_perturbed_windows_turn_and_shift_the_car_and_label_the_way_back():

@@ -379,3 +379,21 @@ def test_turn_clips_states_lie_on_the_expert_route_and_the_clip_test_sees_a_plan
             off = s["label"] - np.array([0.0, 8.0])
             pushed.append(JE.plan_clips(pose, off[None], boxes, gaps_fn, car_half, 2)[0])
     assert pushed and np.mean(pushed) >= 0.8
+
+
+def test_turn_clips_route_offset_is_the_signed_distance_beside_the_route_whatever_the_spacing():
+    """`turn_clips.route_offset` against hand values: beside a straight route, and beside a
+    quarter circle of radius 10 (left turn) a point on a radius 9 circle is 1 m inside (+, left),
+    one on radius 11 is 1 m outside, at any angle along it."""
+    import turn_clips as TC
+
+    line = np.stack([np.arange(0, 20.5, 0.5), np.zeros(41)], 1)
+    got = TC.route_offset(line, np.array([[3.2, 1.0], [10.0, -2.0], [19.9, 0.0]]))
+    np.testing.assert_allclose(got, [1.0, -2.0, 0.0], atol=1e-9)
+    a = np.linspace(0, np.pi / 2, 80)
+    arc = np.stack([10 * np.sin(a), 10 - 10 * np.cos(a)], 1)  # from the origin heading +x, turning left
+    b = np.array([0.3, 0.7, 1.2])
+    inner = np.stack([9 * np.sin(b), 10 - 9 * np.cos(b)], 1)
+    outer = np.stack([11 * np.sin(b), 10 - 11 * np.cos(b)], 1)
+    np.testing.assert_allclose(TC.route_offset(arc, inner), 1.0, atol=0.02)
+    np.testing.assert_allclose(TC.route_offset(arc, outer), -1.0, atol=0.02)

@@ -120,17 +120,50 @@ def junction_windows(poses, drive, step, town, town_names, index, horizon: int,
 
 
 def junction_window_repeat(data, context_frames: int, horizon: int, repeat: int):
-    """(len(data),) int32 `window_repeat` for the policy trainers: `repeat` at the frames of the
-    ExpertData `data` whose window reaches a junction disc (`junction_windows`), 1 elsewhere; and a
-    dict of the counts for the manifest ({"repeat", "windows", "junction_windows", "share"})."""
+    """`window_repeat` with `repeat` at the frames whose window reaches a junction disc, 1 elsewhere,
+    and its counts ({"repeat", "windows", "junction_windows", "share"})."""
+    return window_repeat(data, context_frames, horizon, junction_repeat=repeat)
+
+
+TURN_DEG = 30.0  # a label window "turns" when its heading changes by at least this over the horizon
+
+
+def turn_windows(poses, drive, step, index, horizon: int, min_turn_deg: float = TURN_DEG) -> np.ndarray:
+    """(len(index),) bool: the label of the window at each frame of `index` (its `horizon` later
+    frames of the same drive) turns: the heading at its last waypoint differs from the frame's by
+    at least `min_turn_deg` (either way). Windows that run out of their drive do not count."""
+    poses = np.asarray(poses, np.float64)
+    drive, step, index = np.asarray(drive), np.asarray(step, np.int64), np.asarray(index, np.int64)
+    end = np.minimum(index + horizon, len(poses) - 1)
+    whole = (drive[end] == drive[index]) & (step[end] - step[index] == horizon)
+    dyaw = np.angle(np.exp(1j * (poses[end, 2] - poses[index, 2])))
+    return whole & (np.abs(dyaw) >= math.radians(min_turn_deg))
+
+
+def window_repeat(data, context_frames: int, horizon: int, junction_repeat: int = 1, turn_repeat: int = 1):
+    """(len(data),) int32 `window_repeat` for the policy trainers and a dict of counts for the
+    manifest: `junction_repeat` at the frames whose window reaches a junction disc
+    (`junction_windows`), `turn_repeat` at those whose label turns (`turn_windows`; a subset of
+    the junction windows but for corner discs of the road), the larger where both apply, 1
+    elsewhere. A policy that imitates every window alike under-turns in the turns, which hold few
+    of the windows (experiments/turn_clips.py)."""
     from vanderer_jax.data import dataset as ds
 
+    if junction_repeat < 1 or turn_repeat < 1:
+        raise ValueError(f"repeats must be >= 1, got junction {junction_repeat!r}, turn {turn_repeat!r}")
     idx = ds.window_index(data.drive, data.step, context_frames, horizon)
-    near = junction_windows(data.poses, data.drive, data.step, data.town, data.town_names, idx, horizon)
-    rep = np.ones(len(data), np.int32)
-    rep[idx[near]] = repeat
-    return rep, {"repeat": int(repeat), "windows": int(idx.size), "junction_windows": int(near.sum()),
-                 "share": round(float(near.mean()), 4)}
+    rep = np.ones(len(data.poses), np.int32)
+    info = {"windows": int(idx.size)}
+    if junction_repeat > 1:
+        near = junction_windows(data.poses, data.drive, data.step, data.town, data.town_names, idx, horizon)
+        rep[idx[near]] = junction_repeat
+        info.update(repeat=int(junction_repeat), junction_windows=int(near.sum()), share=round(float(near.mean()), 4))
+    if turn_repeat > 1:
+        turn = turn_windows(data.poses, data.drive, data.step, idx, horizon)
+        rep[idx[turn]] = np.maximum(rep[idx[turn]], turn_repeat)
+        info.update(turn_repeat=int(turn_repeat), turn_windows=int(turn.sum()), turn_share=round(float(turn.mean()), 4),
+                    turn_deg=TURN_DEG)
+    return rep, info
 
 
 def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
