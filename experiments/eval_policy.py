@@ -51,16 +51,18 @@ STRATEGY = {"ours": "random", "nomad": "nomad"}  # the policy driving alone: one
 
 # ============================================================================ held-out drives
 def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, seed: int = HELDOUT_SEED,
-                    progress: bool = True):
+                    progress: bool = True, arc_tangent_scale: float | None = None):
     """Expert drives (`data.expert.drive_batch`, all towns in one batch) from held-out start poses,
-    cut to their collision-free prefixes -> `data.dataset.ExpertData`."""
+    cut to their collision-free prefixes -> `data.dataset.ExpertData`. `arc_tangent_scale`: the
+    expert's junction-arc shape (default: ExpertConfig's, the towns' own)."""
     from vanderer_jax.data import dataset as ds
     from vanderer_jax.data import expert
     from vanderer_jax.data.collect import make_env
     from vanderer_jax.data.planner import RoadGraph
     from vanderer_jax.env.towns import get_town
 
-    ecfg = expert.ExpertConfig(horizon=cfg.policy.horizon, waypoint_spacing=cfg.policy.waypoint_spacing)
+    arcs = {} if arc_tangent_scale is None else {"arc_tangent_scale": float(arc_tangent_scale)}
+    ecfg = expert.ExpertConfig(horizon=cfg.policy.horizon, waypoint_spacing=cfg.policy.waypoint_spacing, **arcs)
     town_objs = [get_town(t) for t in towns_list]
     env = make_env(list(towns_list), cfg.env, horizon=ecfg.horizon)
     poses, tidx = [], []
@@ -120,15 +122,20 @@ def json_safe(d):
 
 def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: str = "val",
                  drives_per_town: int = 4, calls: int = 80, seed: int = HELDOUT_SEED, progress: bool = True,
-                 max_drives: int | None = None, save_to: str | None = None):
+                 max_drives: int | None = None, save_to: str | None = None, arc_tangent_scale: float | None = None):
     """(ExpertData of the held-out drives, description). With `data_dir`: its `split` of the towns
     it has among `towns_list` (the last `max_drives` drives of each town when given); else freshly
-    collected expert drives."""
+    collected expert drives (with `arc_tangent_scale`: the expert's junction arcs, see
+    `collect_heldout`)."""
     from vanderer_jax.data import dataset as ds
 
+    if data_dir is not None and arc_tangent_scale is not None:
+        raise ValueError("arc_tangent_scale is for collected held-out drives, not with a data folder")
     if data_dir is None:
-        data = collect_heldout(cfg, towns_list, drives_per_town, calls, seed, progress)
+        data = collect_heldout(cfg, towns_list, drives_per_town, calls, seed, progress, arc_tangent_scale)
         src = f"collected: {drives_per_town} expert drives x {calls} calls per town, start-pose seed {seed}"
+        if arc_tangent_scale is not None:
+            src += f", junction arcs {arc_tangent_scale:g}"
         if save_to:
             save_data(save_to, data, cfg)
     else:
@@ -419,6 +426,9 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
                    help="held-out expert drives per town (collected; with --data: at most this many are used)")
     p.add_argument("--drive-calls", type=int, default=80, help="policy calls per held-out drive (collected)")
     p.add_argument("--max-windows", type=int, default=200, help="evaluated windows per town (evenly spread)")
+    p.add_argument("--arc-tangent-scale", type=float, default=None, metavar="S",
+                   help="collected held-out drives: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; "
+                        "default the towns' own, 0.9); for a policy trained on data collected with another")
     p.add_argument("--img-dir", default=IMG_DIR, help="where the PNG figure goes (default docs/img)")
     p.add_argument("--save-data", default=None, help="write the collected held-out drives to this data folder "
                    "(reuse them with --data DIR --split all)")
@@ -439,6 +449,8 @@ def main(argv=None) -> dict:
     p.set_defaults(out_dir=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "eval_policy"))
     args = p.parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if args.arc_tangent_scale is not None and not (args.arc_tangent_scale > 0 and args.data is None):
+        p.error("--arc-tangent-scale must be > 0 and is for collected held-out drives (not with --data)")
     if not methods or any(m not in STRATEGY for m in methods):
         raise ValueError(f"--methods must list some of {sorted(STRATEGY)}, got {args.methods!r}")
     from tqdm.auto import tqdm
@@ -448,7 +460,8 @@ def main(argv=None) -> dict:
     nets, cfg, winfo = ccs.load_nets(cfg, ["vae"], weights_dir=args.weights, random_init=args.random_init,
                                      seed=args.seed)
     data, src = heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
-                             progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data)
+                             progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data,
+                             arc_tangent_scale=args.arc_tangent_scale)
     present = town_names_present(data)
     key = jax.random.key(args.seed)
 

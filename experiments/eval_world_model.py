@@ -223,7 +223,8 @@ def main(argv=None) -> dict:
     cfg = ccs.with_sample_steps(cfg, args.wm_sample_steps)
     weights = dict(winfo)
     data, src = ep.heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
-                                progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data)
+                                progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data,
+                                arc_tangent_scale=args.arc_tangent_scale)
     present = ep.town_names_present(data)
     key = jax.random.key(args.seed)
     F = cfg.world_model.context_frames

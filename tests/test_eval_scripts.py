@@ -67,6 +67,14 @@ def test_nomad_min_over_samples_error(data_dir):
     assert np.all(e["min"] <= e["mean"] + 1e-6)
 
 
+def test_heldout_junction_arcs_are_for_collected_drives_only(data_dir):
+    cfg = eval_policy.ccs.build_config("tiny")
+    with pytest.raises(ValueError, match="arc_tangent_scale"):
+        eval_policy.heldout_data(cfg, ["town02"], data_dir, "val", arc_tangent_scale=1.5)
+    with pytest.raises(SystemExit):  # refused by the CLI before anything is collected or loaded
+        eval_policy.main(["--preset", "tiny", "--arc-tangent-scale", "0"])
+
+
 def test_label_drift_places_plans_in_the_world():
     # a drive's own next poses, put in the robot frame of its current pose, come back where they were
     t = np.linspace(0, 3, 9)
