@@ -20,13 +20,19 @@ states:
   placed every 0.5 m along them (`collisions.plan_poses`, the test behind the 'plan' fault),
   overlap a curb. **Whole-plan clip**: the same over all 8 waypoints (as `junction_exits.py`).
 
-The expert's labels are clear here by construction of the towns (every way through every
-junction is, `tests/test_towns.py`), so every clip is the net's. Per town, per turn class of the
+- **How far the plans turn**: the signed distance of the plan's 2nd waypoint beside the route
+  (`route_offset`; + towards the inside of the turn), in left and right turns with the car in the
+  junction disc. Measured against the route, not the label: in turns the car's call step (4.5-4.8
+  m) is shorter than the labels' 5 m spacing, so a label-based offset mixes spacing into it.
+
+The expert's route is clear by construction of the towns (every way through every junction is,
+`tests/test_towns.py`); its 8-point label joined by straight chords clips in a handful of states
+(a tight town03 left turn), so nearly every clip is the net's. Per town, per turn class of the
 exit (left / straight / right by the approach heading) and per where the car is (before the
 junction disc, in it, past it), the share of plans that clip.
 
     python experiments/turn_clips.py --approaches-per-town 40 --samples 32
-    python experiments/turn_clips.py --weights build/w5cpu --tag s5cpu
+    python experiments/turn_clips.py --weights DIR --arc-tangent-scale 1.5 --tag NAME
 """
 
 from __future__ import annotations
