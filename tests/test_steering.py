@@ -4,9 +4,9 @@ With the shipped cpu weights at a T-junction approach in town01 (exits: straight
 synthetic score that rewards the final waypoint's lateral offset towards the exit the unguided
 policy (NoMaD*) takes less often (it takes it for 10-50 % of keys: a real choice) must make the
 VANDERER step execute that exit for >= 85 % of keys, at least 40 points more than the policy
-alone (measured: 0.41 -> 0.94 toward the straight exit; one CEM iteration 0.81). The literal DDPM
+alone (measured: 0.19 -> 0.97 toward the straight exit; one CEM iteration 0.69). The literal DDPM
 sampler, whose chain noise decides the mode, must not steer: it moves the share by less than 25
-points (measured 0.50 -> 0.44 toward the left exit; that is the fault this test guards against:
+points (measured 0.28 -> 0.41 toward the straight exit; that is the fault this test guards against:
 CEM refits x_T, then a fresh chain ignores it).
 """
 
