@@ -19,7 +19,6 @@ states:
   tracks before it replans), joined from the car by straight segments, with the car's footprint
   placed every 0.5 m along them (`collisions.plan_poses`, the test behind the 'plan' fault),
   overlap a curb. **Whole-plan clip**: the same over all 8 waypoints (as `junction_exits.py`).
-
 - **How far the plans turn**: the signed distance of the plan's 2nd waypoint beside the route
   (`route_offset`; + towards the inside of the turn), in left and right turns with the car in the
   junction disc. Measured against the route, not the label: in turns the car's call step (4.5-4.8

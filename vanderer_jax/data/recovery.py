@@ -145,8 +145,9 @@ def window_repeat(data, context_frames: int, horizon: int, junction_repeat: int 
     manifest: `junction_repeat` at the frames whose window reaches a junction disc
     (`junction_windows`), `turn_repeat` at those whose label turns (`turn_windows`; a subset of
     the junction windows but for corner discs of the road), the larger where both apply, 1
-    elsewhere. A policy that imitates every window alike under-turns in the turns, which hold few
-    of the windows (experiments/turn_clips.py)."""
+    elsewhere. The turn repeat tests whether a policy under-turns because the turns hold few of
+    the windows; at 3 on the stage-5 data its plans turned no more (experiments/turn_clips.py,
+    docs/results.md)."""
     from vanderer_jax.data import dataset as ds
 
     if junction_repeat < 1 or turn_repeat < 1:
