@@ -145,34 +145,32 @@ def shares(rows, key, pred=lambda r: True):
     return (float(np.mean([r[key] for r in rs])), len(rs)) if rs else (float("nan"), 0)
 
 
-def table(rows, towns, key_suffix, group) -> list[str]:
-    """Markdown rows: per town (and pooled) x group value, the share of each sampler's plans that clip."""
-    vals = {"turn": CLASSES, "where": WHERE}[group]
-    head = f"| town | {'turn' if group == 'turn' else 'car'} | states | " + " | ".join(LABEL[w] for w in WHO) + " |"
-    lines = [head, "|" + "---|" * (3 + len(WHO))]
+def grouped_table(rows, towns, who, key_suffix, group, values, fmt, only=lambda r: True) -> list[str]:
+    """Markdown rows: per town (and pooled) x value of `group`, the mean of each of `who`'s
+    `<who><key_suffix>` over the states that `only` keeps."""
+    lines = [f"| town | {'car' if group == 'where' else 'turn'} | states | " + " | ".join(LABEL[w] for w in who) + " |",
+             "|" + "---|" * (3 + len(who))]
     for t in (*towns, "pooled"):
-        for v in (*vals, "all"):
+        for v in values:
             def pred(r, t=t, v=v):
-                return (t == "pooled" or r["town"] == t) and (v == "all" or r[group] == v)
-            n = shares(rows, "dp_ddim" + key_suffix, pred)[1]
-            if not n:
-                continue
-            cells = [f"{shares(rows, w + key_suffix, pred)[0]:.3f}" for w in WHO]
-            lines.append(f"| {t} | {v} | {n} | " + " | ".join(cells) + " |")
+                return (t == "pooled" or r["town"] == t) and (v == "all" or r[group] == v) and only(r)
+            n = shares(rows, who[0] + key_suffix, pred)[1]
+            if n:
+                lines.append(f"| {t} | {v} | {n} | "
+                             + " | ".join(format(shares(rows, w + key_suffix, pred)[0], fmt) for w in who) + " |")
     return lines
+
+
+def table(rows, towns, key_suffix, group) -> list[str]:
+    """The share of each sampler's plans (and the expert's label) that clip, by turn or by where."""
+    vals = {"turn": CLASSES, "where": WHERE}[group]
+    return grouped_table(rows, towns, WHO, key_suffix, group, (*vals, "all"), ".3f")
 
 
 def inside_table(rows, towns) -> list[str]:
-    lines = ["| town | turn | states | " + " | ".join(LABEL[w] for w in SAMPLERS) + " |", "|" + "---|" * (3 + len(SAMPLERS))]
-    for t in (*towns, "pooled"):
-        for v in ("left", "right"):
-            def pred(r, t=t, v=v):
-                return (t == "pooled" or r["town"] == t) and r["turn"] == v and r["where"] == "in"
-            n = shares(rows, "dp_ddim_inside_m", pred)[1]
-            if n:
-                lines.append(f"| {t} | {v} | {n} | "
-                             + " | ".join(f"{shares(rows, w + '_inside_m', pred)[0]:+.2f}" for w in SAMPLERS) + " |")
-    return lines
+    """How far each sampler's 2nd waypoint lies inside the turn, left and right turns, car in the disc."""
+    return grouped_table(rows, towns, SAMPLERS, "_inside_m", "turn", ("left", "right"), "+.2f",
+                         only=lambda r: r["where"] == "in")
 
 
 def markdown(rows, towns, args, info) -> str:
@@ -204,6 +202,7 @@ def main(argv=None):
     from tqdm import tqdm
 
     from collisions import box_gaps_fn
+    from curiosity_cost_study import parse_towns
     from junction_exits import build, curb_boxes, plan_clips
     from vanderer_jax import pretrained
     from vanderer_jax.cli import enable_compilation_cache
@@ -212,10 +211,10 @@ def main(argv=None):
 
     enable_compilation_cache()
     t0 = time.time()
-    town_names = [t for t in args.towns.split(",") if t]
-    unknown = [t for t in town_names if t not in towns_mod.TOWN_NAMES]
-    if unknown:
-        raise SystemExit(f"unknown towns {unknown}; known: {list(towns_mod.TOWN_NAMES)}")
+    try:
+        town_names = parse_towns(args.towns)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     base = get_preset(args.preset)
     env = make_env(tuple(town_names), base.env)
     n_exec = int(base.env.exec_waypoints)

@@ -349,11 +349,7 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
         cfg = preset.policy
         repeat, info = recovery.window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat,
                                               args.turn_repeat)
-        if args.junction_repeat > 1:
-            labels["junction_repeat"] = {k: info[k] for k in ("repeat", "windows", "junction_windows", "share")}
-        if args.turn_repeat > 1:
-            labels["turn_repeat"] = {k: info[k] for k in ("turn_repeat", "windows", "turn_windows", "turn_share",
-                                                          "turn_deg")}
+        labels.update(recovery.repeat_manifest(info))
         log(f"repeated windows: {info}")
 
     def stage(name, steps, **kw):

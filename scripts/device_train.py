@@ -435,11 +435,7 @@ def main_train(args) -> int:
 
         rep, info = recovery.window_repeat(train, cfg.context_frames, cfg.horizon, args.junction_repeat,
                                            args.turn_repeat)
-        if args.junction_repeat > 1:
-            run.manifest["junction_repeat"] = {k: info[k] for k in ("repeat", "windows", "junction_windows", "share")}
-        if args.turn_repeat > 1:
-            run.manifest["turn_repeat"] = {k: info[k] for k in ("turn_repeat", "windows", "turn_windows",
-                                                                "turn_share", "turn_deg")}
+        run.manifest.update(recovery.repeat_manifest(info))
         run.write_manifest()
         log(f"repeated windows: {info}")
         return rep

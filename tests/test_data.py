@@ -570,6 +570,8 @@ def test_turn_windows_are_those_whose_label_turns_and_window_repeat_takes_the_la
     rep, info = recovery.window_repeat(data, 1, 4, junction_repeat=1, turn_repeat=3)
     assert set(np.unique(rep)) == {1, 3} and info["turn_windows"] == int(got[idx].sum())
     np.testing.assert_array_equal(rep[idx] == 3, got[idx])
+    assert recovery.repeat_manifest(info) == {"turn_repeat": {k: info[k] for k in (
+        "turn_repeat", "windows", "turn_windows", "turn_share", "turn_deg")}}  # no junction entry at repeat 1
     with pytest.raises(ValueError):
         recovery.window_repeat(data, 1, 4, turn_repeat=0)
 

@@ -167,6 +167,18 @@ def window_repeat(data, context_frames: int, horizon: int, junction_repeat: int 
     return rep, info
 
 
+def repeat_manifest(info: dict) -> dict:
+    """`window_repeat`'s counts as the manifest entries of the repeats it applied:
+    {"junction_repeat": {repeat, windows, junction_windows, share}, "turn_repeat": {turn_repeat,
+    windows, turn_windows, turn_share, turn_deg}}, each only when that repeat was > 1."""
+    out = {}
+    if "junction_windows" in info:
+        out["junction_repeat"] = {k: info[k] for k in ("repeat", "windows", "junction_windows", "share")}
+    if "turn_windows" in info:
+        out["turn_repeat"] = {k: info[k] for k in ("turn_repeat", "windows", "turn_windows", "turn_share", "turn_deg")}
+    return out
+
+
 def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
     with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module
