@@ -87,6 +87,9 @@ def parse(argv=None):
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="policy: start from DIR/policy.msgpack (e.g. vanderer_jax/weights) at half the peak "
                         "learning rate instead of from a fresh init")
+    p.add_argument("--finetune-only", action="store_true",
+                   help="policy, with --init-from: keep DIR/policy.msgpack as the base (not trained further) "
+                        "and train only the per-town fine-tunes from it (--steps policy_ft=N per town)")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
     p.add_argument("--share", action="append", default=[], metavar="STAGE=W",
@@ -138,6 +141,8 @@ def parse(argv=None):
         p.error("--arc-tangent-scale must be > 0")
     if args.init_from and not os.path.exists(os.path.join(args.init_from, "policy.msgpack")):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
+    if args.finetune_only and (not args.init_from or args.no_finetune):
+        p.error("--finetune-only needs --init-from (the base it fine-tunes) and excludes --no-finetune")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
         p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
     if args.junction_repeat < 1 or args.turn_repeat < 1:
@@ -540,18 +545,27 @@ def main_train(args) -> int:
         # the labels and perturbed windows above are the stage's too: training gets what is left of
         # its share, and stops at the run's deadline whatever the share says (then writes its weights)
         b_fit = max(0.0, b - (time.time() - t))
-        res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_k, init=init,
-                                  budget_s=b_fit, deadline=run.deadline - run.reserve, steps=steps_for(kind),
-                                  log_path=run.log_path, progress=args.progress, log=log, seed=args.seed,
-                                  cache=cache, **fut)
+        if kind == "policy" and args.finetune_only:
+            # the base is the init as stored (its own manifest tells how it was trained); its time
+            # share flows on to the fine-tunes
+            res = tr.StageResult(init, cfg, {"steps": 0, "steps_this_run": 0, "epochs": 0.0, "windows": 0,
+                                             "compile_s": 0.0, "final_loss": None, "val_loss": None,
+                                             "finetune_only": True}, None)
+            log(f"policy: --finetune-only, the base is {args.init_from}/policy.msgpack unchanged")
+        else:
+            res = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, tc=tc_k, init=init,
+                                      budget_s=b_fit, deadline=run.deadline - run.reserve, steps=steps_for(kind),
+                                      log_path=run.log_path, progress=args.progress, log=log, seed=args.seed,
+                                      cache=cache, **fut)
         base_stored = tr.params_as_stored(res.params, args.store_dtype)
         rec = run.write_pack(f"{kind}.msgpack", {"params": base_stored})
         run.manifest["nets"][kind] = {**common(kind, cfg, res.info, stored_val(res, base_stored)), **rec}
         dt = time.time() - t
         run.manifest["stages"][kind] = {"s": round(dt, 2)}
-        log(f"{kind}: {res.info['steps']} steps ({res.info['epochs']} epochs over {res.info['windows']} windows) "
-            f"in {dt:.1f}s (compile {res.info['compile_s']}s), loss {res.info['final_loss']:.4f}, "
-            f"val {res.info['val_loss']}")
+        if not res.info.get("finetune_only"):
+            log(f"{kind}: {res.info['steps']} steps ({res.info['epochs']} epochs over {res.info['windows']} windows) "
+                f"in {dt:.1f}s (compile {res.info['compile_s']}s), loss {res.info['final_loss']:.4f}, "
+                f"val {res.info['val_loss']}")
         run.event(stage=kind, seconds=round(dt, 2))
         run.write_manifest()
         if f"{kind}_ft" in plan:

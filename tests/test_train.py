@@ -310,7 +310,18 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert man2["nets"]["policy"]["init_from"]["sha256"] == want and man2["nets"]["policy"]["finetune"]
     assert man2["nets"]["policy"]["train_config"]["lr"] == pytest.approx(
         0.5 * tr.DEFAULTS["policy"].lr) and "policy: from" in stdout2
-    for bad in (["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
+    # --finetune-only: the base stays the unpacked one, bit for bit; only the towns' fine-tunes train
+    out3, stdout3 = _device_run(tmp_path / "ft", "policy", ["--vae-from", wdir, "--init-from", wdir,
+                                                            "--finetune-only"])
+    man3 = json.load(open(os.path.join(out3, "manifest.json")))
+    assert man3["nets"]["policy"]["steps"] == 0 and man3["nets"]["policy_town01"]["steps"] > 0
+    shipped = tr.from_msgpack(open(os.path.join(out, "policy.msgpack"), "rb").read())["params"]
+    kept = tr.from_msgpack(open(os.path.join(out3, "policy.msgpack"), "rb").read())["params"]
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(shipped),
+                                                     jax.tree_util.tree_leaves(kept)))
+    assert man3["nets"]["policy_town02"]["val_loss_base"] is not None and "policy_ft" in stdout3
+    for bad in (["--finetune-only"], ["--init-from", wdir, "--finetune-only", "--no-finetune"],
+                ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
                 ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"]):
         with pytest.raises(SystemExit):
             device_train.parse(["--out", str(tmp_path / "o"), *bad])
