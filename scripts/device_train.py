@@ -90,6 +90,9 @@ def parse(argv=None):
     p.add_argument("--finetune-only", action="store_true",
                    help="policy, with --init-from: keep DIR/policy.msgpack as the base (not trained further) "
                         "and train only the per-town fine-tunes from it (--steps policy_ft=N per town)")
+    p.add_argument("--finetune-towns", default=None, metavar="TOWNS",
+                   help="comma-separated: fine-tune only these towns (default: every town in the data); the "
+                        "data is still collected in all --towns")
     p.add_argument("--stages", default=",".join(STAGES))
     p.add_argument("--no-finetune", action="store_true")
     p.add_argument("--share", action="append", default=[], metavar="STAGE=W",
@@ -141,6 +144,14 @@ def parse(argv=None):
         p.error("--arc-tangent-scale must be > 0")
     if args.init_from and not os.path.exists(os.path.join(args.init_from, "policy.msgpack")):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
+    if args.finetune_towns is not None:
+        ft = [t.strip() for t in args.finetune_towns.split(",") if t.strip()]
+        from vanderer_jax.data import collect as col
+
+        unknown = [t for t in ft if t not in col.parse_towns(args.towns)]
+        if not ft or unknown:
+            p.error(f"--finetune-towns: one or more of --towns ({args.towns}), got {args.finetune_towns!r}")
+        args.finetune_towns = ft
     if args.finetune_only and (not args.init_from or args.no_finetune):
         p.error("--finetune-only needs --init-from (the base it fine-tunes) and excludes --no-finetune")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
@@ -387,7 +398,8 @@ def main_train(args) -> int:
         f"loaded in {time.time() - t:.1f}s")
     if len(train) == 0:
         raise RuntimeError("no training frames")
-    town_list = [n for n in train.town_names if np.any(train.town == train.town_names.index(n))]
+    town_list = [n for n in train.town_names if np.any(train.town == train.town_names.index(n))
+                 and (args.finetune_towns is None or n in args.finetune_towns)]
 
     futures_by_horizon: dict = {}
 

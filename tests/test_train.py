@@ -312,15 +312,17 @@ def test_device_script_tiny_outputs_load(tmp_path):
         0.5 * tr.DEFAULTS["policy"].lr) and "policy: from" in stdout2
     # --finetune-only: the base stays the unpacked one, bit for bit; only the towns' fine-tunes train
     out3, stdout3 = _device_run(tmp_path / "ft", "policy", ["--vae-from", wdir, "--init-from", wdir,
-                                                            "--finetune-only"])
+                                                            "--finetune-only", "--finetune-towns", "town02"])
     man3 = json.load(open(os.path.join(out3, "manifest.json")))
-    assert man3["nets"]["policy"]["steps"] == 0 and man3["nets"]["policy_town01"]["steps"] > 0
+    assert man3["nets"]["policy"]["steps"] == 0 and man3["nets"]["policy_town02"]["steps"] > 0
+    assert "policy_town01" not in man3["nets"]  # --finetune-towns: the others are not fine-tuned
     shipped = tr.from_msgpack(open(os.path.join(out, "policy.msgpack"), "rb").read())["params"]
     kept = tr.from_msgpack(open(os.path.join(out3, "policy.msgpack"), "rb").read())["params"]
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(shipped),
                                                      jax.tree_util.tree_leaves(kept)))
     assert man3["nets"]["policy_town02"]["val_loss_base"] is not None and "policy_ft" in stdout3
-    for bad in (["--finetune-only"], ["--init-from", wdir, "--finetune-only", "--no-finetune"],
+    for bad in (["--finetune-only"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
+                ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
                 ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"]):
         with pytest.raises(SystemExit):
