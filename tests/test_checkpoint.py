@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -116,3 +117,38 @@ def test_load_weights_per_town_fallback(tmp_path):
     assert "world_model_town01.msgpack" in msg and "world_model.msgpack" in msg and "PolicyConfig" in msg
     assert W.WEIGHTS_DIR.name == "weights"
     assert W.available(tmp_path) == ["policy", "policy_town02"]
+
+
+def test_interpolate_weights_mixes_base_and_finetune(tmp_path):
+    """scripts/interpolate_weights.py: alpha 0 is the base, 1 the fine-tune, 0.25 a quarter of the
+    way (float16 storage), the manifest names both files; mismatched trees and alpha outside
+    [0, 1] are refused."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "scripts"))
+    try:
+        import interpolate_weights as IW
+    finally:
+        sys.path.pop(0)
+    from vanderer_jax import pretrained
+    from vanderer_jax.train import trainers as tr
+
+    tiny = get_preset("tiny")
+    base = tr.cast_floats(pretrained.random_params(tiny, jax.random.key(0), "random").policy, "float32")
+    ft = jax.tree_util.tree_map(lambda x: x + 1.0, base)
+    bdir, fdir, odir = tmp_path / "b", tmp_path / "f", tmp_path / "o"
+    save_params(bdir / "policy.msgpack", tr.params_as_stored(base, "float16"), {"config": tiny.policy})
+    save_params(fdir / "policy_town01.msgpack", tr.params_as_stored(ft, "float16"), {"config": tiny.policy})
+    for alpha in (0.0, 0.25, 1.0):
+        assert IW.main(["--preset", "tiny", "--town", "town01", "--base-dir", str(bdir), "--finetune-dir",
+                        str(fdir), "--alpha", str(alpha), "--out-dir", str(odir)]) == 0
+        got, man = W.load_weights("policy", base, town="town01", expected_config=tiny.policy, weights_dir=odir)
+        want = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float16).astype(np.float32) + alpha, base)
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(np.asarray(g, np.float32), w, rtol=2e-3, atol=2e-3)
+        assert man["interpolation"]["alpha"] == alpha
+        assert man["interpolation"]["finetune_sha256"] != man["interpolation"]["base_sha256"]
+    with pytest.raises(SystemExit):
+        IW.main(["--town", "town01", "--finetune-dir", str(fdir), "--alpha", "1.5", "--out-dir", str(odir)])
+    with pytest.raises(ValueError, match="different trees"):
+        IW.interpolate(base, {"other": np.zeros(3)}, 0.5)
