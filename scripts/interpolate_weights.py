@@ -74,7 +74,11 @@ def main(argv=None) -> int:
     ft, fm = W.load_weights(args.name, tmpl, town=args.town, expected_config=kind_cfg,
                             weights_dir=args.finetune_dir)
     mixed = interpolate(base, ft, args.alpha)
-    meta = {k: v for k, v in fm.items() if k not in ("file", "sha256", "num_bytes", "param_count", "tree")}
+    # the fine-tune's manifest (config, town, data) without what describes its file or its losses,
+    # which the mixture does not have
+    drop = ("file", "sha256", "num_bytes", "param_count", "tree", "final_loss", "val_loss", "val_loss_stored",
+            "val_loss_base", "selection")
+    meta = {k: v for k, v in fm.items() if k not in drop}
     meta["interpolation"] = {"alpha": args.alpha, "base_sha256": bm.get("sha256"),
                              "finetune_sha256": fm.get("sha256"),
                              "rule": "(1 - alpha) * base + alpha * fine-tune, every float leaf (WiSE-FT)"}

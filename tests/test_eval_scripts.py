@@ -405,3 +405,31 @@ def test_turn_clips_route_offset_is_the_signed_distance_beside_the_route_whateve
     outer = np.stack([11 * np.sin(b), 10 - 11 * np.cos(b)], 1)
     np.testing.assert_allclose(TC.route_offset(arc, inner), 1.0, atol=0.02)
     np.testing.assert_allclose(TC.route_offset(arc, outer), -1.0, atol=0.02)
+
+
+def test_trap_probe_takes_every_lane_end_and_flags_a_car_that_stops(tmp_path):
+    """`trap_probe.probe_lanes` holds the lanes into town03's node-0 hairpin (one way on), which
+    the junction approaches (>= 2 exits) leave out; `moved_last` is the distance over the last
+    calls, so a car pressed into a curb (the same pose for the last calls) is trapped and one
+    cruising 5 m per call is not; the script runs end to end (tiny untrained nets) and writes one
+    row per lane and key."""
+    import _junctions as J
+    import trap_probe as TP
+    from vanderer_jax.env import towns
+
+    town = towns.get_town("town03")
+    lanes = TP.probe_lanes(town)
+    into_0 = [i for i in lanes if int(town.lane_edge[i][1]) == 0]
+    assert into_0 and not set(into_0) & set(J.qualifying_lanes(town))
+    assert set(J.qualifying_lanes(town)) <= set(lanes)
+    cruise = np.stack([np.arange(10) * 5.0, np.zeros(10), np.zeros(10)], 1)
+    stuck = cruise.copy()
+    stuck[5:] = stuck[5]  # the last 4 calls end where the 6th did
+    got = TP.moved_last(np.stack([cruise, stuck]), 4)
+    np.testing.assert_allclose(got, [20.0, 0.0])
+    rows = TP.main(["--preset", "tiny", "--random-init", "--towns", "town02", "--calls", "2", "--repeats", "2",
+                    "--window", "1", "--out", str(tmp_path / "tp")])
+    assert len(rows) == 2 * len(TP.probe_lanes(towns.get_town("town02")))
+    assert {"trapped", "moved_last_m", "trapped_node"} <= set(rows[0])
+    with pytest.raises(SystemExit):
+        TP.main(["--window", "16", "--calls", "16"])
