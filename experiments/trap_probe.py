@@ -9,14 +9,17 @@ every call as in a run) for `--calls` calls, `--repeats` times with other keys. 
 at ~5 m per call): pressed into a curb, or stopped.
 
 Per town: lanes, drives, trapped drives and the nodes they were trapped nearest; the per-drive
-rows in the JSON. One `jit(vmap)` over all of a town's drives.
+rows in the JSON. One `jit(vmap)` over all of a town's drives (town03, 376 drives of 32 calls: ~7
+min on the 2-core AMD EPYC VM). With 16 calls 18 of town03's drives were flagged, with 32 calls 8:
+the others were cars still turning slowly through a corner; the cars pinned at a curb (5 of the
+8 drives into node 0's wedge) stay.
 
 The probe exists because the 300-call PF runs and the plan measures at the expert's junction
 states (`junction_exits.py`, `turn_clips.py`) all missed a town03 fine-tune that drove into the
 acute wedge of the node-0 hairpin and stayed there for the rest of 3 of 20 runs at the paper's
 length (docs/results.md, per-town fine-tunes).
 
-    python experiments/trap_probe.py --towns town03 --weights build/w_ft6 --tag ft6
+    python experiments/trap_probe.py --towns town03 --tag base_t03_c32
 """
 
 from __future__ import annotations
@@ -84,7 +87,7 @@ def main(argv=None):
     p.add_argument("--towns", default="town01,town02,town03,town04,town05")
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     p.add_argument("--random-init", action="store_true", help="untrained nets (smoke test only)")
-    p.add_argument("--calls", type=int, default=16, help="policy calls per drive")
+    p.add_argument("--calls", type=int, default=32, help="policy calls per drive")
     p.add_argument("--repeats", type=int, default=4, help="drives (keys) per lane")
     p.add_argument("--start-before", type=float, default=40.0,
                    help="metres from the car's start to the lane's end node")
