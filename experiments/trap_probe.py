@@ -38,18 +38,9 @@ import _junctions as J  # noqa: E402
 
 
 def probe_lanes(town) -> list[int]:
-    """Lanes whose end node has a successor other than the lane's start node (a way on), long
-    enough to hold the context poses behind the car."""
-    from vanderer_jax.env import towns
-
-    out = []
-    for i, (a, b) in enumerate(town.lane_edge):
-        if not [c for c in town.successors(int(b)) if c != a]:
-            continue
-        if towns._polyline_length(town.lane_polylines[i]) < J.CONTEXT_POSES * J.CALL_SPACING_M + 4.0:
-            continue
-        out.append(i)
-    return out
+    """Lanes whose end node has a way on besides the U-turn (`_junctions.qualifying_lanes` with one
+    exit: corners and hairpins too), long enough to hold the context poses behind the car."""
+    return J.qualifying_lanes(town, min_exits=1)
 
 
 def moved_last(poses: np.ndarray, window: int) -> np.ndarray:

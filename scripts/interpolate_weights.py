@@ -47,7 +47,7 @@ def interpolate(base, finetune, alpha: float):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--name", default="policy")
+    p.add_argument("--name", default="policy", choices=("policy", "nomad"))
     p.add_argument("--town", required=True, help="the fine-tune's town (<name>_<town>.msgpack)")
     p.add_argument("--base-dir", default="vanderer_jax/weights", help="holds <name>.msgpack, the base")
     p.add_argument("--finetune-dir", required=True, help="holds <name>_<town>.msgpack, the fine-tune")
