@@ -129,6 +129,15 @@ def parse(argv=None):
                    help="each perturbed window is drawn this many times as often as a frame's window")
     p.add_argument("--augment-yaw-deg", type=float, default=30.0)
     p.add_argument("--augment-offset-m", type=float, default=1.0)
+    p.add_argument("--augment-junction", type=int, default=0, metavar="N",
+                   help="policy, with --recovery-length: N more windows rendered at perturbed poses inside "
+                        "junction discs (turned up to --augment-junction-yaw-deg, shifted up to "
+                        "--augment-junction-offset-m off the expert's path, labelled with the way back onto "
+                        "it; data/recovery.junction_perturbed_windows), drawn --augment-repeat times as often")
+    p.add_argument("--augment-junction-yaw-deg", type=float, default=45.0)
+    p.add_argument("--augment-junction-offset-m", type=float, default=1.5)
+    p.add_argument("--augment-junction-margin-m", type=float, default=2.0,
+                   help="--augment-junction: windows whose current pose lies within node radius + this")
     p.add_argument("--junction-repeat", type=int, default=1, metavar="R",
                    help="policy: draw the windows that reach a junction disc (data/recovery.junction_windows) "
                         "R times as often as the others")
@@ -136,8 +145,12 @@ def parse(argv=None):
                    help="policy: draw the windows whose label turns by >= 30 degrees (data/recovery.turn_windows) "
                         "R times as often (the larger of this and --junction-repeat where both apply)")
     args = p.parse_args(argv)
-    if args.augment and not args.recovery_length:
-        p.error("--augment needs --recovery-length (the perturbed windows' labels are recovery labels)")
+    if (args.augment or args.augment_junction) and not args.recovery_length:
+        p.error("--augment and --augment-junction need --recovery-length (the perturbed windows' labels are "
+                "recovery labels)")
+    if args.augment_junction < 0 or not 0 < args.augment_junction_yaw_deg < 90 or args.augment_junction_offset_m < 0:
+        p.error("--augment-junction must be >= 0, --augment-junction-yaw-deg in (0, 90), "
+                "--augment-junction-offset-m >= 0")
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
     if not args.arc_tangent_scale > 0:
@@ -423,7 +436,8 @@ def main_train(args) -> int:
         return futures_by_horizon[horizon]
 
     def perturbed(cfg) -> dict:
-        """--augment windows of the train split, rendered here and encoded by the VAE."""
+        """--augment (open road) and --augment-junction windows of the train split, rendered here and
+        encoded by the VAE."""
         from vanderer_jax.data import recovery
         from vanderer_jax.env import make_env
         from vanderer_jax.train import augment
@@ -431,15 +445,33 @@ def main_train(args) -> int:
         t = time.time()
         h, c = cfg.horizon, cfg.context_frames
         idx = ds.window_index(train.drive, train.step, c, h)
-        frames, ctx, fut = recovery.perturbed_windows(
-            train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
-            args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
-            yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m)
+        if args.finetune_only:  # only the fine-tuned towns train on them
+            keep = [train.town_names.index(n) for n in town_list]
+            idx = idx[np.isin(np.asarray(train.town)[idx], keep)]
+        parts, info = [], {"repeat": args.augment_repeat}
+        if args.augment:
+            parts.append(recovery.perturbed_windows(
+                train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
+                args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
+                yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m))
+            info.update(windows=int(len(parts[-1][0])), yaw_max_deg=args.augment_yaw_deg,
+                        offset_max_m=args.augment_offset_m)
+        if args.augment_junction:
+            parts.append(recovery.junction_perturbed_windows(
+                train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment_junction,
+                h, args.recovery_length, np.random.default_rng([args.seed, 317]), context_frames=c,
+                yaw_max_deg=args.augment_junction_yaw_deg, offset_max_m=args.augment_junction_offset_m,
+                margin_m=args.augment_junction_margin_m))
+            info["junction"] = {"windows": int(len(parts[-1][0])), "yaw_max_deg": args.augment_junction_yaw_deg,
+                                "offset_max_m": args.augment_junction_offset_m,
+                                "margin_m": args.augment_junction_margin_m}
+        frames = np.concatenate([p_[0] for p_ in parts])
+        ctx = np.concatenate([p_[1] for p_ in parts])
+        fut = np.concatenate([p_[2] for p_ in parts])
         env = make_env(tuple(train.town_names), preset.env)
         town = np.asarray(train.town)[frames].astype(np.int32)
         lat = augment.perturbed_latents(env, vae_params, vcfg, cfg, town, ctx, chunk=256)
-        info = {"windows": int(len(frames)), "repeat": args.augment_repeat, "yaw_max_deg": args.augment_yaw_deg,
-                "offset_max_m": args.augment_offset_m, "s": round(time.time() - t, 2)}
+        info["s"] = round(time.time() - t, 2)
         run.manifest["augment"] = info
         run.write_manifest()
         log(f"augment: {info}")
@@ -460,7 +492,7 @@ def main_train(args) -> int:
     def common(kind, cfg, info, stored_val=None, extra=None):
         if kind in ("policy", "nomad") and args.recovery_length:
             extra = {"recovery_length_m": args.recovery_length, **(extra or {})}
-        if kind == "policy" and args.augment:
+        if kind == "policy" and (args.augment or args.augment_junction):
             extra = {"augment": run.manifest.get("augment"), **(extra or {})}
         if kind == "policy" and args.init_from:
             extra = {"init_from": run.manifest.get("init_from"), **(extra or {})}
@@ -543,7 +575,7 @@ def main_train(args) -> int:
         b = run.budget(kind, remaining(kind))
         log(f"{kind}: budget {b:.0f}s")
         fut = recovery_labels(cfg.horizon)
-        if kind == "policy" and args.augment:
+        if kind == "policy" and (args.augment or args.augment_junction):
             fut = {**fut, "extra_train": perturbed(cfg)}
         if kind == "policy" and (args.junction_repeat > 1 or args.turn_repeat > 1):
             fut = {**fut, "window_repeat": window_repeat(cfg)}

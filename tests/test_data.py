@@ -608,3 +608,60 @@ def test_perturbed_windows_turn_and_shift_the_car_and_label_the_way_back():
     # the labels come back: one call ahead the offset is o exp(-5 m / 5 m) (where the lane matcher sees it)
     ok1, off1, _ = recovery.open_road_offsets(fut[:, 1].astype(np.float64), town)
     np.testing.assert_allclose(off1[ok1], off[ok1] * np.exp(-1.0), atol=0.05)
+
+
+def test_junction_perturbed_windows_leave_the_expert_path_and_label_the_way_back_onto_it():
+    """Along an expert route that turns through a town01 junction: every window starts in a node
+    disc, its car is turned <= the yaw bound and shifted <= the offset bound along the driven
+    pose's right normal, its context poses are clear of the town's boxes, and its labels run from
+    the perturbed pose back onto the driven path as d exp(-s_k / L) along each waypoint's normal
+    (re-derived here from the driven poses)."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town01")
+    node = next(i for i in range(len(town.nodes)) if len(town.successors(i)) >= 3)
+    a, b = town.successors(node)[:2]
+    pl = towns._resample(np.asarray(towns.route_polyline(town, [a, node, b]), np.float64), 2.0)
+    tan = towns._tangents(pl)
+    poses = np.concatenate([pl, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
+    n = len(poses)
+    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    index = ds.window_index(drive, step, 4, 8)
+    L = 5.0
+    frames, ctx, fut = recovery.junction_perturbed_windows(
+        poses, drive, step, tid, ("town01",), index, 40, 8, L, np.random.default_rng(1),
+        yaw_max_deg=45.0, offset_max_m=1.5)
+    assert 5 < len(frames) <= 40 and len(set(frames.tolist())) == len(frames)
+    assert ctx.shape == (len(frames), 4, 3) and fut.shape == (len(frames), 9, 3)
+    assert recovery.near_node(poses[frames, :2], town).all()
+    assert set(frames.tolist()) <= set(index.tolist())
+    p = poses.astype(np.float64)
+    nrm = np.stack([np.sin(p[frames, 2]), -np.cos(p[frames, 2])], 1)
+    rel = ctx[:, -1, :2] - p[frames, :2]
+    d = np.sum(rel * nrm, axis=1)
+    np.testing.assert_allclose(np.sum(rel * tan[frames], axis=1), 0.0, atol=1e-3)  # sideways only
+    assert np.all(np.abs(d) <= 1.5 + 1e-4) and np.abs(d).max() > 0.3
+    psi = np.degrees(np.angle(np.exp(1j * (p[frames, 2] - ctx[:, -1, 2]))))
+    assert np.all(np.abs(psi) <= 45.0 + 1e-3) and np.abs(psi).max() > 10.0
+    assert not recovery.cars_collide(town, ctx.reshape(-1, 3), 0.1).any()
+    np.testing.assert_array_equal(fut[:, 0], ctx[:, -1])
+    for k in (1, 4, 8):
+        s = np.array([np.linalg.norm(np.diff(p[f:f + k + 1, :2], axis=0), axis=1).sum() for f in frames])
+        nk = np.stack([np.sin(p[frames + k, 2]), -np.cos(p[frames + k, 2])], 1)
+        want = p[frames + k, :2] + (d * np.exp(-s / L))[:, None] * nk
+        np.testing.assert_allclose(fut[:, k, :2], want, atol=1e-3)
+        np.testing.assert_allclose(fut[:, k, 2], p[frames + k, 2], atol=1e-6)
+    # whole or ramped in: the oldest context pose is the driven one or shifted as the current one
+    d_old = np.linalg.norm(ctx[:, 0, :2] - p[frames - 3, :2], axis=1)
+    assert np.all((d_old < 1e-4) | (np.abs(d_old - np.abs(d)) < 1e-3))
+    # a wide shift puts some cars on the curb: those are redrawn or dropped, never returned
+    _, ctx_w, _ = recovery.junction_perturbed_windows(
+        poses, drive, step, tid, ("town01",), index, 40, 8, L, np.random.default_rng(2), offset_max_m=6.0)
+    assert not recovery.cars_collide(town, ctx_w.reshape(-1, 3), 0.1).any()
+    far = index[~recovery.near_node(poses[index, :2], town)]
+    with pytest.raises(ValueError, match="junction disc"):
+        recovery.junction_perturbed_windows(poses, drive, step, tid, ("town01",), far, 4, 8, L,
+                                            np.random.default_rng(0))
+    with pytest.raises(ValueError, match="yaw_max_deg"):
+        recovery.junction_perturbed_windows(poses, drive, step, tid, ("town01",), index, 4, 8, L,
+                                            np.random.default_rng(0), yaw_max_deg=95.0)

@@ -312,8 +312,15 @@ def test_device_script_tiny_outputs_load(tmp_path):
         0.5 * tr.DEFAULTS["policy"].lr) and "policy: from" in stdout2
     # --finetune-only: the base stays the unpacked one, bit for bit; only the towns' fine-tunes train
     out3, stdout3 = _device_run(tmp_path / "ft", "policy", ["--vae-from", wdir, "--init-from", wdir,
-                                                            "--finetune-only", "--finetune-towns", "town02"])
+                                                            "--finetune-only", "--finetune-towns", "town02",
+                                                            "--recovery-length", "5", "--augment-junction", "6",
+                                                            "--augment-junction-margin-m", "1000"])
     man3 = json.load(open(os.path.join(out3, "manifest.json")))
+    # --augment-junction: perturbed windows in junction discs (the synthetic drives reach none: a wide
+    # margin makes every window count), the town02 ones in its fine-tune
+    aj = man3["augment"]["junction"]
+    assert 0 < aj["windows"] <= 6 and aj["yaw_max_deg"] == 45.0 and "windows" not in man3["augment"]
+    assert man3["nets"]["policy_town02"]["extra_windows"] > 0
     assert man3["nets"]["policy"]["steps"] == 0 and man3["nets"]["policy_town02"]["steps"] > 0
     assert "policy_town01" not in man3["nets"]  # --finetune-towns: the others are not fine-tuned
     shipped = tr.from_msgpack(open(os.path.join(out, "policy.msgpack"), "rb").read())["params"]
@@ -324,7 +331,9 @@ def test_device_script_tiny_outputs_load(tmp_path):
     for bad in (["--finetune-only"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
                 ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
-                ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"]):
+                ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"],
+                ["--augment-junction", "4"], ["--recovery-length", "5", "--augment-junction", "4",
+                                              "--augment-junction-yaw-deg", "90"]):
         with pytest.raises(SystemExit):
             device_train.parse(["--out", str(tmp_path / "o"), *bad])
 

@@ -278,3 +278,86 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
     pert[frames] = ctx[:, -1]
     fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m, rows=frames)
     return frames, ctx.astype(np.float32), fut
+
+
+def cars_collide(town, poses, margin_m: float = 0.0) -> np.ndarray:
+    """(n,) bool: the car's footprint at each pose (n, 3), grown by `margin_m`, overlaps one of the
+    town's collidable boxes (`towns.car_collides` per pose)."""
+    from vanderer_jax.env import towns as towns_mod
+
+    poses = np.asarray(poses, np.float64)
+    return np.array([towns_mod.car_collides(town, x, y, yaw, margin=margin_m) for x, y, yaw in poses], bool)
+
+
+def junction_perturbed_windows(poses, drive, step, town, town_names, index, n: int, horizon: int,
+                               length_m: float, rng: np.random.Generator, context_frames: int = 4,
+                               yaw_max_deg: float = 45.0, offset_max_m: float = 1.5,
+                               margin_m: float = DISC_MARGIN_M, clearance_m: float = 0.1):
+    """Windows of states the expert never drives inside junctions: where `perturbed_windows`
+    leaves off. The car at a window whose current pose lies within node radius + `margin_m` of a
+    junction node (a turn, a crossing, a hairpin, the roundabout) is turned up to `yaw_max_deg`
+    and shifted up to `offset_max_m` sideways off the expert's own path (there is no single lane
+    centre to come back to there), and labelled with the way back onto that path: waypoint k of
+    the driven future moved along its right normal by d exp(-s_k / length_m) (d: the shift, s_k:
+    distance the expert drove to it), the current pose being the perturbed one. A policy that saw
+    only the expert's turns has never seen the view of a car that under-turned or swung wide in
+    one, and plans on from there into the corner curb (docs/results.md, what the car hits).
+
+    Perturbations whose context poses put the car's footprint (grown by `clearance_m`) on a
+    collidable box are redrawn (up to four draws per window, then the window is dropped). The
+    context frames carry the perturbation whole or ramped in from none at the oldest frame, half
+    each, as `perturbed_windows`. Returns (frames (m,), context poses (m, context_frames, 3),
+    futures (m, horizon + 1, 3)), m <= n."""
+    from vanderer_jax.env import towns as towns_mod
+
+    if not length_m > 0:
+        raise ValueError(f"length_m must be > 0, got {length_m!r}")
+    if not 0 < yaw_max_deg < 90 or offset_max_m < 0:
+        raise ValueError(f"yaw_max_deg must be in (0, 90) and offset_max_m >= 0, got {yaw_max_deg!r}, {offset_max_m!r}")
+    poses = np.asarray(poses, np.float64)
+    index = np.asarray(index, np.int64)
+    tids = np.asarray(town)
+    near = np.zeros(len(index), bool)
+    for tid, name in enumerate(town_names):
+        sel = np.flatnonzero(tids[index] == tid)
+        if len(sel):
+            near[sel] = near_node(poses[index[sel], :2], towns_mod.get_town(name), margin_m)
+    cand = index[near]
+    if cand.size == 0:
+        raise ValueError("junction_perturbed_windows: no window starts in a junction disc")
+    order = rng.permutation(cand)
+    offs = np.arange(-(context_frames - 1), 1)
+    k = np.arange(horizon + 1)
+    ramp_c = np.linspace(0.0, 1.0, context_frames)
+    frames, ctxs, futs = [], [], []
+    town_objs = {tid: towns_mod.get_town(name) for tid, name in enumerate(town_names)}
+    for f in order:
+        if len(frames) >= n:
+            break
+        tw = town_objs[int(tids[f])]
+        j = f + offs
+        nrm = np.stack([np.sin(poses[j, 2]), -np.cos(poses[j, 2])], 1)  # right normals of the context poses
+        for _ in range(4):
+            psi = math.radians(rng.uniform(-yaw_max_deg, yaw_max_deg))
+            d = rng.uniform(-offset_max_m, offset_max_m)
+            ramp = np.ones(context_frames) if rng.random() < 0.5 else ramp_c
+            ctx = poses[j].copy()
+            ctx[:, :2] += (d * ramp)[:, None] * nrm
+            ctx[:, 2] -= psi * ramp
+            if not cars_collide(tw, ctx, clearance_m).any():
+                break
+        else:
+            continue
+        jf = f + k
+        fut = poses[jf].copy()
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fut[:, :2], axis=0), axis=1))])
+        fnrm = np.stack([np.sin(fut[:, 2]), -np.cos(fut[:, 2])], 1)
+        fut[:, :2] += (d * np.exp(-s / float(length_m)))[:, None] * fnrm
+        fut[0] = ctx[-1]
+        frames.append(int(f))
+        ctxs.append(ctx)
+        futs.append(fut)
+    if not frames:
+        raise ValueError("junction_perturbed_windows: every perturbation put the car on a box")
+    o = np.argsort(frames)
+    return (np.asarray(frames, np.int64)[o], np.asarray(ctxs, np.float32)[o], np.asarray(futs, np.float32)[o])
