@@ -32,6 +32,15 @@ junction disc, in it, past it), the share of plans that clip.
 
     python experiments/turn_clips.py --approaches-per-town 40 --samples 32
     python experiments/turn_clips.py --weights DIR --arc-tangent-scale 1.5 --tag NAME
+
+**Off the route** (`--perturb-yaw-deg Y --perturb-offset-m D`, the mechanism test of the junction
+perturbations a policy may train on, `data/recovery.junction_perturbed_windows`): each state's
+car and its context poses are turned by psi ~ U(-Y, Y) and shifted by d ~ U(-D, D) along the
+route's right normal (redrawn, up to 8 times, while the car's footprint would overlap a box;
+the state is dropped after that), and the table "Way back to the route" gives, per sampler, the
+mean of |car's offset from the route| - |the 2nd waypoint's offset|: positive when the plans
+head back onto the expert's path, zero when they keep the car's offset, negative when they leave
+it further.
 """
 
 from __future__ import annotations
@@ -69,6 +78,8 @@ def parse_args(argv=None):
     p.add_argument("--after", type=float, default=10.0, help="last car position, metres past the node")
     p.add_argument("--arc-tangent-scale", type=float, default=None,
                    help="the route's junction-arc shape (default: the towns' own, towns.ARC_TANGENT_SCALE)")
+    p.add_argument("--perturb-yaw-deg", type=float, default=0.0, help="turn each car by up to this (see above)")
+    p.add_argument("--perturb-offset-m", type=float, default=0.0, help="shift each car by up to this off the route")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     p.add_argument("--tag", default="", help="suffix of the output files (e.g. the weights' name)")
@@ -80,11 +91,31 @@ def parse_args(argv=None):
         p.error("--before and --after must be >= 0 and span some road")
     if args.arc_tangent_scale is not None and args.arc_tangent_scale <= 0:
         p.error("--arc-tangent-scale must be > 0")
+    if not 0 <= args.perturb_yaw_deg < 90 or args.perturb_offset_m < 0:
+        p.error("--perturb-yaw-deg must be in [0, 90) and --perturb-offset-m >= 0")
     return args
 
 
+def perturb(town, poses: np.ndarray, rng, yaw_deg: float, offset_m: float, tries: int = 8):
+    """`poses` (C, 3) turned by psi ~ U(-yaw_deg, yaw_deg) and shifted by d ~ U(-offset_m,
+    offset_m) along each pose's right normal, redrawn while the car's footprint at one of them
+    overlaps a collidable box: (poses, psi in degrees, d), or None after `tries` draws."""
+    from vanderer_jax.data.recovery import cars_collide
+
+    nrm = np.stack([np.sin(poses[:, 2]), -np.cos(poses[:, 2])], 1)
+    for _ in range(tries):
+        psi, d = rng.uniform(-yaw_deg, yaw_deg), rng.uniform(-offset_m, offset_m)
+        q = np.asarray(poses, np.float64).copy()
+        q[:, :2] += d * nrm
+        q[:, 2] -= math.radians(psi)
+        if not cars_collide(town, q, 0.1).any():
+            return q.astype(np.float32), float(psi), float(d)
+    return None
+
+
 def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
-                arc_tangent_scale: float | None = None) -> list[dict]:
+                arc_tangent_scale: float | None = None, perturb_yaw_deg: float = 0.0,
+                perturb_offset_m: float = 0.0) -> list[dict]:
     """`n` deterministic states on the expert's way through the junctions of `town_name`: the
     approach lanes in turn (`_junctions.approach_states` order), the exits of each drawn in turn,
     the car's distance to the node uniform in [-before, after] along the route. Each is a dict:
@@ -110,6 +141,12 @@ def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
         s_car = float(np.clip(s_node + rng.uniform(-before, after), back, total - 1.0))
         pts = [towns._point_at(route, s_car - j * J.CALL_SPACING_M) for j in range(J.CONTEXT_POSES, -1, -1)]
         poses = np.array([[p[0], p[1], math.atan2(t[1], t[0])] for p, t in pts], np.float32)
+        psi = d_off = 0.0
+        if perturb_yaw_deg > 0 or perturb_offset_m > 0:
+            got = perturb(town, poses, rng, perturb_yaw_deg, perturb_offset_m)
+            if got is None:
+                continue
+            poses, psi, d_off = got
         pose = poses[-1].astype(np.float64)
         i0 = int(round(s_car / ROUTE_STEP_M))
         idx = np.minimum(i0 + np.arange(1, 9) * int(round(5.0 / ROUTE_STEP_M)), len(route) - 1)
@@ -121,7 +158,7 @@ def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
         ahead = route[max(i0 - 10, 0): i0 + int(60 / ROUTE_STEP_M)]  # the route from 5 m behind to 60 m ahead
         out.append(dict(town=town_name, lane=st.lane, node=st.node, exit=e, turn=exit_class(st, e),
                         where=where, to_node_m=float(s_car - s_node), poses=poses, label=label, route=ahead,
-                        index=k))
+                        index=k, psi_deg=psi, shift_m=d_off))
     return out
 
 
@@ -173,8 +210,22 @@ def inside_table(rows, towns) -> list[str]:
                          only=lambda r: r["where"] == "in")
 
 
+def back_table(rows, towns) -> list[str]:
+    """How far each sampler's 2nd waypoint comes back towards the route, by where the car is."""
+    return grouped_table(rows, towns, SAMPLERS, "_back_m", "where", (*WHERE, "all"), "+.2f")
+
+
 def markdown(rows, towns, args, info) -> str:
     n_exec = info["exec_waypoints"]
+    perturbed = args.perturb_yaw_deg > 0 or args.perturb_offset_m > 0
+    off = [] if not perturbed else [
+        "## Way back to the route", "",
+        f"Every car turned by psi ~ U(+-{args.perturb_yaw_deg:g}) degrees and shifted by d ~ "
+        f"U(+-{args.perturb_offset_m:g}) m off the route (mean |psi| "
+        f"{np.mean([abs(r['psi_deg']) for r in rows]):.1f} degrees, mean |d| "
+        f"{np.mean([abs(r['shift_m']) for r in rows]):.2f} m). Mean of |the car's offset from the route| - "
+        "|the 2nd waypoint's| (m): + = the plans head back onto the expert's path.", "",
+        *back_table(rows, towns), ""]
     return "\n".join([
         f"# Plans that clip a curb on the way through a junction ({args.preset} preset"
         f"{', ' + args.tag if args.tag else ''})", "",
@@ -191,7 +242,7 @@ def markdown(rows, towns, args, info) -> str:
         "## How far the plans turn: the 2nd waypoint's mean distance beside the expert's route (m)", "",
         "Towards the inside of the turn (+: the plan turns more than the route, -: less, wider); left and "
         "right turns, the car in the junction disc.", "",
-        *inside_table(rows, towns), "",
+        *inside_table(rows, towns), "", *off,
         f"Wall time {info['seconds']:.0f} s (compile {info['compile_seconds']:.0f} s).", ""])
 
 
@@ -219,7 +270,8 @@ def main(argv=None):
     env = make_env(tuple(town_names), base.env)
     n_exec = int(base.env.exec_waypoints)
     states = {t: turn_states(t, args.approaches_per_town, args.seed, args.before, args.after,
-                             args.arc_tangent_scale) for t in town_names}
+                             args.arc_tangent_scale, args.perturb_yaw_deg, args.perturb_offset_m)
+              for t in town_names}
     fn, gaps_fn, rows, compile_s, shas = None, box_gaps_fn(), [], 0.0, {}
     bar = tqdm(total=sum(len(v) for v in states.values()), desc="turn clips", unit="state")
     for ti, town in enumerate(town_names):
@@ -246,6 +298,9 @@ def main(argv=None):
                 row[w + "_whole"] = float(plan_clips(pose, p, boxes, gaps_fn, env._car_half).mean())
                 # + : the plan's 2nd waypoint lies inside the route's turn (turns more), - : wider
                 row[w + "_inside_m"] = float(np.mean(route_offset(st["route"], J.robot_to_world(pose, p[:, 1]))) * inside)
+                # |the car's offset from the route| - |the 2nd waypoint's|: + = heading back onto it
+                row[w + "_back_m"] = float(abs(route_offset(st["route"], pose[None, :2].astype(np.float64))[0])
+                                           - np.mean(np.abs(route_offset(st["route"], J.robot_to_world(pose, p[:, 1])))))
             rows.append(row)
             bar.update(1)
     bar.close()

@@ -389,6 +389,39 @@ def test_turn_clips_states_lie_on_the_expert_route_and_the_clip_test_sees_a_plan
     assert pushed and np.mean(pushed) >= 0.8
 
 
+def test_turn_clips_perturbed_states_leave_the_route_by_the_drawn_turn_and_shift_clear_of_boxes():
+    """`turn_states(..., perturb_yaw_deg, perturb_offset_m)`: every car and its context poses are
+    the unperturbed ones turned by the state's psi and shifted by its d along their right normals
+    (|psi|, |d| within the bounds), none on a box, and the car sits |d| beside the route (its
+    2nd label waypoint, on the route, comes back by that much)."""
+    import turn_clips as TC
+    from vanderer_jax.data.recovery import cars_collide
+    from vanderer_jax.env import towns
+
+    town = towns.get_town("town01")
+    got = TC.turn_states("town01", 10, 0, 15.0, 10.0, None, 30.0, 1.0)
+    assert len(got) >= 8
+    assert max(abs(s["psi_deg"]) for s in got) > 5.0 and max(abs(s["shift_m"]) for s in got) > 0.2
+    rng = np.random.default_rng(3)
+    for s in got:
+        assert abs(s["psi_deg"]) <= 30.0 and abs(s["shift_m"]) <= 1.0
+        assert not cars_collide(town, s["poses"], 0.1).any()
+        car = s["poses"][-1].astype(np.float64)
+        assert abs(abs(TC.route_offset(s["route"], car[None, :2])[0]) - abs(s["shift_m"])) < 0.05
+        wp2 = s["label"][1]
+        c, sn = np.cos(car[2]), np.sin(car[2])
+        world = car[:2] + np.array([c * wp2[0] - sn * wp2[1], sn * wp2[0] + c * wp2[1]])
+        assert abs(TC.route_offset(s["route"], world[None])[0]) < 0.05
+    # the perturbation itself: a straight route, poses turned and shifted exactly as drawn
+    line = np.array([[0.0, 0.0, 0.0], [4.5, 0.0, 0.0], [9.0, 0.0, 0.0], [13.5, 0.0, 0.0]], np.float32)
+    far = towns.get_town("town01")
+    lane = max(far.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    mid = np.asarray(lane[len(lane) // 2])
+    q, psi, d = TC.perturb(far, line + np.r_[mid, 0.0].astype(np.float32), rng, 20.0, 0.5)
+    np.testing.assert_allclose(q[:, 1] - mid[1], -d, atol=1e-4)  # right normal of heading +x is -y
+    np.testing.assert_allclose(q[:, 2], -np.radians(psi), atol=1e-5)
+
+
 def test_turn_clips_route_offset_is_the_signed_distance_beside_the_route_whatever_the_spacing():
     """`turn_clips.route_offset` against hand values: beside a straight route, and beside a
     quarter circle of radius 10 (left turn) a point on a radius 9 circle is 1 m inside (+, left),
