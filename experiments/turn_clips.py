@@ -38,9 +38,11 @@ perturbations a policy may train on, `data/recovery.junction_perturbed_windows`)
 car and its context poses are turned by psi ~ U(-Y, Y) and shifted by d ~ U(-D, D) along the
 route's right normal (redrawn, up to 8 times, while the car's footprint would overlap a box;
 the state is dropped after that), and the table "Way back to the route" gives, per sampler, the
-mean of |car's offset from the route| - |the 2nd waypoint's offset|: positive when the plans
-head back onto the expert's path, zero when they keep the car's offset, negative when they leave
-it further.
+mean of the car's distance from the nearest of the junction's exit routes less its 2nd
+waypoint's (the plans may take another exit than the drawn one): positive when the plans head
+back onto an expert path, zero when they keep the car's offset, negative when they leave it
+further. Run it unperturbed too: there the car is on a route and the value is minus the plans'
+own spread beside the routes.
 """
 
 from __future__ import annotations
@@ -156,9 +158,15 @@ def turn_states(town_name: str, n: int, seed: int, before: float, after: float,
         dist_node = float(np.linalg.norm(pose[:2] - st.node_xy))
         where = "in" if dist_node <= st.node_radius else ("before" if s_car < s_node else "past")
         ahead = route[max(i0 - 10, 0): i0 + int(60 / ROUTE_STEP_M)]  # the route from 5 m behind to 60 m ahead
+        # every exit's route near the car (the plans may take another exit than the drawn one)
+        routes = []
+        for e2 in range(len(st.exit_nodes)):
+            r2 = route if e2 == e else exit_route(st, e2, scale)
+            j2 = int(np.argmin(np.linalg.norm(r2 - pose[:2], axis=1)))
+            routes.append(r2[max(j2 - 10, 0): j2 + int(60 / ROUTE_STEP_M)])
         out.append(dict(town=town_name, lane=st.lane, node=st.node, exit=e, turn=exit_class(st, e),
                         where=where, to_node_m=float(s_car - s_node), poses=poses, label=label, route=ahead,
-                        index=k, psi_deg=psi, shift_m=d_off))
+                        routes=routes, index=k, psi_deg=psi, shift_m=d_off))
     return out
 
 
@@ -175,6 +183,11 @@ def route_offset(route, xy) -> np.ndarray:
     r = xy - foot[np.arange(len(xy)), j]
     side = np.sign(ab[j, 0] * r[:, 1] - ab[j, 1] * r[:, 0])
     return side * d[np.arange(len(xy)), j]
+
+
+def nearest_route_m(routes, xy) -> np.ndarray:
+    """(n,) distance (m) of world points (n, 2) from the nearest of the exit `routes`."""
+    return np.min([np.abs(route_offset(r, xy)) for r in routes], axis=0)
 
 
 def shares(rows, key, pred=lambda r: True):
@@ -218,13 +231,17 @@ def back_table(rows, towns) -> list[str]:
 def markdown(rows, towns, args, info) -> str:
     n_exec = info["exec_waypoints"]
     perturbed = args.perturb_yaw_deg > 0 or args.perturb_offset_m > 0
-    off = [] if not perturbed else [
+    off = [
+        "## Way back to the route", "",
+        "The cars on a route (unperturbed): the mean of minus the 2nd waypoint's distance from the nearest exit "
+        "route (m), the plans' own spread beside the expert's paths.", "",
+        *back_table(rows, towns), ""] if not perturbed else [
         "## Way back to the route", "",
         f"Every car turned by psi ~ U(+-{args.perturb_yaw_deg:g}) degrees and shifted by d ~ "
         f"U(+-{args.perturb_offset_m:g}) m off the route (mean |psi| "
         f"{np.mean([abs(r['psi_deg']) for r in rows]):.1f} degrees, mean |d| "
-        f"{np.mean([abs(r['shift_m']) for r in rows]):.2f} m). Mean of |the car's offset from the route| - "
-        "|the 2nd waypoint's| (m): + = the plans head back onto the expert's path.", "",
+        f"{np.mean([abs(r['shift_m']) for r in rows]):.2f} m). Mean of the car's distance from the nearest exit "
+        "route less its 2nd waypoint's (m): + = the plans head back onto an expert path.", "",
         *back_table(rows, towns), ""]
     return "\n".join([
         f"# Plans that clip a curb on the way through a junction ({args.preset} preset"
@@ -289,7 +306,7 @@ def main(argv=None):
             if not rows:
                 compile_s = time.time() - t1
             pose = st["poses"][-1]
-            row = {k: v for k, v in st.items() if k not in ("poses", "label", "route")}
+            row = {k: v for k, v in st.items() if k not in ("poses", "label", "route", "routes")}
             row["pose"] = pose.tolist()
             plans = {**{w: np.asarray(out[w]) for w in SAMPLERS}, "expert": st["label"][None]}
             inside = {"left": 1.0, "right": -1.0}.get(st["turn"], 0.0)
@@ -298,9 +315,9 @@ def main(argv=None):
                 row[w + "_whole"] = float(plan_clips(pose, p, boxes, gaps_fn, env._car_half).mean())
                 # + : the plan's 2nd waypoint lies inside the route's turn (turns more), - : wider
                 row[w + "_inside_m"] = float(np.mean(route_offset(st["route"], J.robot_to_world(pose, p[:, 1]))) * inside)
-                # |the car's offset from the route| - |the 2nd waypoint's|: + = heading back onto it
-                row[w + "_back_m"] = float(abs(route_offset(st["route"], pose[None, :2].astype(np.float64))[0])
-                                           - np.mean(np.abs(route_offset(st["route"], J.robot_to_world(pose, p[:, 1])))))
+                # distance to the nearest exit route, the car's less the 2nd waypoint's: + = back onto one
+                row[w + "_back_m"] = float(nearest_route_m(st["routes"], pose[None, :2].astype(np.float64))[0]
+                                           - np.mean(nearest_route_m(st["routes"], J.robot_to_world(pose, p[:, 1]))))
             rows.append(row)
             bar.update(1)
     bar.close()

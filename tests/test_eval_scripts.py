@@ -412,6 +412,8 @@ def test_turn_clips_perturbed_states_leave_the_route_by_the_drawn_turn_and_shift
         c, sn = np.cos(car[2]), np.sin(car[2])
         world = car[:2] + np.array([c * wp2[0] - sn * wp2[1], sn * wp2[0] + c * wp2[1]])
         assert abs(TC.route_offset(s["route"], world[None])[0]) < 0.05
+        assert any(r.shape == s["route"].shape and np.array_equal(r, s["route"]) for r in s["routes"])
+        assert TC.nearest_route_m(s["routes"], car[None, :2])[0] <= abs(s["shift_m"]) + 0.05
     # the perturbation itself: a straight route, poses turned and shifted exactly as drawn
     line = np.array([[0.0, 0.0, 0.0], [4.5, 0.0, 0.0], [9.0, 0.0, 0.0], [13.5, 0.0, 0.0]], np.float32)
     far = towns.get_town("town01")
