@@ -338,6 +338,17 @@ def main_train(args) -> int:
     run.manifest.update(device=dev, jax=jax.__version__, towns=towns, town_hash=col.town_hash(towns))
     log(f"device {dev}, jax {jax.__version__}, preset {preset.name}, budget {args.budget_s:.0f}s, stages {stages}")
     run.write_manifest()
+    vae_json = os.path.join(args.vae_from, "vae.json") if args.vae_from else None
+    if (vae_json and "vae" not in stages and any(k in stages for k in ("policy", "world_model"))
+            and os.path.exists(vae_json)):
+        # the same check as after loading the VAE below, before minutes of collection: a --towns
+        # subset has another towns' hash than a VAE trained on all of them
+        vm0 = json.load(open(vae_json))
+        ok = {vm0.get("town_hash"), *(v.get("town_hash") for v in vm0.get("validated_town_hashes") or [])}
+        if run.manifest["town_hash"] not in ok:
+            raise ValueError(f"the VAE in {args.vae_from} was trained on other towns than --towns {args.towns} "
+                             "(and not revalidated on them); collect in the VAE's towns and pick the fine-tuned "
+                             "ones with --finetune-towns")
 
     def tc_for(kind):
         tc = tr.DEFAULTS[kind]

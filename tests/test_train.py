@@ -328,6 +328,14 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(shipped),
                                                      jax.tree_util.tree_leaves(kept)))
     assert man3["nets"]["policy_town02"]["val_loss_base"] is not None and "policy_ft" in stdout3
+    # a --towns subset against a VAE of other towns fails before collecting, not after
+    cmd = [sys.executable, os.path.join(ROOT, "scripts", "device_train.py"), "--preset", "tiny", "--budget-s", "60",
+           "--data", str(tmp_path / "sub_data"), "--out", str(tmp_path / "sub_out"), "--towns", "town01",
+           "--stages", "collect,policy", "--vae-from", wdir]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode != 0 and "trained on other towns than --towns town01" in p.stdout + p.stderr
+    assert not os.path.exists(tmp_path / "sub_data" / "manifest.json")  # nothing collected
     for bad in (["--finetune-only"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
                 ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
