@@ -148,9 +148,10 @@ def parse(argv=None):
     if (args.augment or args.augment_junction) and not args.recovery_length:
         p.error("--augment and --augment-junction need --recovery-length (the perturbed windows' labels are "
                 "recovery labels)")
-    if args.augment_junction < 0 or not 0 < args.augment_junction_yaw_deg < 90 or args.augment_junction_offset_m < 0:
+    if (args.augment_junction < 0 or not 0 < args.augment_junction_yaw_deg < 90 or args.augment_junction_offset_m < 0
+            or args.augment_junction_margin_m < 0):
         p.error("--augment-junction must be >= 0, --augment-junction-yaw-deg in (0, 90), "
-                "--augment-junction-offset-m >= 0")
+                "--augment-junction-offset-m and --augment-junction-margin-m >= 0")
     if args.lateral_noise_fade < 0 or (args.lateral_noise_fade and not args.lateral_noise):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
     if not args.arc_tangent_scale > 0:
