@@ -100,19 +100,15 @@ def parse_args(argv=None):
 
 def perturb(town, poses: np.ndarray, rng, yaw_deg: float, offset_m: float, tries: int = 8):
     """`poses` (C, 3) turned by psi ~ U(-yaw_deg, yaw_deg) and shifted by d ~ U(-offset_m,
-    offset_m) along each pose's right normal, redrawn while the car's footprint at one of them
-    overlaps a collidable box: (poses, psi in degrees, d), or None after `tries` draws."""
-    from vanderer_jax.data.recovery import cars_collide
+    offset_m) along each pose's right normal, clear of every box
+    (`recovery.draw_clear_perturbation`): (poses, psi in degrees, d), or None after `tries` draws."""
+    from vanderer_jax.data.recovery import draw_clear_perturbation
 
-    nrm = np.stack([np.sin(poses[:, 2]), -np.cos(poses[:, 2])], 1)
-    for _ in range(tries):
-        psi, d = rng.uniform(-yaw_deg, yaw_deg), rng.uniform(-offset_m, offset_m)
-        q = np.asarray(poses, np.float64).copy()
-        q[:, :2] += d * nrm
-        q[:, 2] -= math.radians(psi)
-        if not cars_collide(town, q, 0.1).any():
-            return q.astype(np.float32), float(psi), float(d)
-    return None
+    got = draw_clear_perturbation(town, poses, rng, yaw_deg, offset_m, tries)
+    if got is None:
+        return None
+    q, psi, d = got
+    return q.astype(np.float32), math.degrees(psi), float(d)
 
 
 def turn_states(town_name: str, n: int, seed: int, before: float, after: float,

@@ -180,6 +180,13 @@ def parse(argv=None):
 WARM_START_LR_FRAC = 0.5  # --init-from: half the net's peak rate (scripts/cpu_train.py's)
 
 
+def vae_covers(vae_manifest: dict, town_hash: str) -> bool:
+    """The VAE was trained on these towns, or re-measured on them and stamped
+    (scripts/revalidate_weights.py)."""
+    stamped = (v.get("town_hash") for v in vae_manifest.get("validated_town_hashes") or [])
+    return town_hash in {vae_manifest.get("town_hash"), *stamped}
+
+
 def warm_start_policy(preset, weights_dir):
     """(float32 params, manifest) of `weights_dir/policy.msgpack`, to train on from."""
     from vanderer_jax import pretrained
@@ -344,9 +351,7 @@ def main_train(args) -> int:
             and os.path.exists(vae_json)):
         # the same check as after loading the VAE below, before minutes of collection: a --towns
         # subset has another towns' hash than a VAE trained on all of them
-        vm0 = json.load(open(vae_json))
-        ok = {vm0.get("town_hash"), *(v.get("town_hash") for v in vm0.get("validated_town_hashes") or [])}
-        if run.manifest["town_hash"] not in ok:
+        if not vae_covers(json.load(open(vae_json)), run.manifest["town_hash"]):
             raise ValueError(f"the VAE in {args.vae_from} was trained on other towns than --towns {args.towns} "
                              "(and not revalidated on them); collect in the VAE's towns and pick the fine-tuned "
                              "ones with --finetune-towns")
@@ -555,8 +560,7 @@ def main_train(args) -> int:
         scale = vm.get("scale_factor") or (vm.get("config") or {}).get("scale_factor")
         vcfg = dataclasses.replace(vcfg, scale_factor=float(scale))
         vae_extra = {"vae_sha256": vm.get("sha256"), "vae_from": args.vae_from}
-        # trained on these towns, or re-measured on them and stamped (scripts/revalidate_weights.py)
-        if run.manifest["town_hash"] not in {vm.get("town_hash"), *(v.get("town_hash") for v in vm.get("validated_town_hashes") or [])}:
+        if not vae_covers(vm, run.manifest["town_hash"]):
             raise ValueError(f"the VAE in {args.vae_from} was trained on other towns "
                              f"({vm.get('town_hash')} != {run.manifest['town_hash']}) and not revalidated on these")
         log(f"vae: loaded from {args.vae_from} (scale factor {vcfg.scale_factor:.4f})")

@@ -96,23 +96,31 @@ def open_road_offsets(poses: np.ndarray, town) -> tuple[np.ndarray, np.ndarray, 
     return ok, offset, np.stack([t[:, 1], -t[:, 0]], 1)
 
 
+def near_node_by_town(xy: np.ndarray, town, town_names, margin_m: float = DISC_MARGIN_M) -> np.ndarray:
+    """(n,) bool: `near_node` of each point (n, 2) in its own town (`town` (n,) indices into
+    `town_names`)."""
+    from vanderer_jax.env import towns as towns_mod
+
+    tids = np.asarray(town)
+    near = np.zeros(len(tids), bool)
+    for tid, name in enumerate(town_names):
+        sel = np.nonzero(tids == tid)[0]
+        if len(sel):
+            near[sel] = near_node(np.asarray(xy)[sel], towns_mod.get_town(name), margin_m)
+    return near
+
+
 def junction_windows(poses, drive, step, town, town_names, index, horizon: int,
                      margin_m: float = DISC_MARGIN_M) -> np.ndarray:
     """(len(index),) bool: the window at each frame of `index` (that frame and its `horizon` later
     frames of the same drive) has a pose within node radius + `margin_m` of a junction node: the
     windows whose labels turn or cross a junction, where the open-road relabelling does not
     apply."""
-    from vanderer_jax.env import towns as towns_mod
-
     poses = np.asarray(poses, np.float64)
-    drive, step, tids = np.asarray(drive), np.asarray(step, np.int64), np.asarray(town)
+    drive, step = np.asarray(drive), np.asarray(step, np.int64)
     index = np.asarray(index, np.int64)
     n = len(poses)
-    near = np.zeros(n, bool)
-    for tid, name in enumerate(town_names):
-        sel = np.nonzero(tids == tid)[0]
-        if len(sel):
-            near[sel] = near_node(poses[sel, :2], towns_mod.get_town(name), margin_m)
+    near = near_node_by_town(poses[:, :2], town, town_names, margin_m)
     k = np.arange(horizon + 1)
     j = np.minimum(index[:, None] + k[None], n - 1)
     same = (drive[j] == drive[index, None]) & (step[j] - step[index, None] == k[None])
@@ -289,6 +297,28 @@ def cars_collide(town, poses, margin_m: float = 0.0) -> np.ndarray:
     return np.array([towns_mod.car_collides(town, x, y, yaw, margin=margin_m) for x, y, yaw in poses], bool)
 
 
+def draw_clear_perturbation(town, poses, rng: np.random.Generator, yaw_max_deg: float, offset_max_m: float,
+                            tries: int, clearance_m: float = 0.1, ramped_half: bool = False):
+    """`poses` (C, 3, oldest first) turned by psi ~ U(-yaw_max_deg, yaw_max_deg) and shifted by
+    d ~ U(-offset_max_m, offset_max_m) along each pose's right normal, redrawn while the car's
+    footprint (grown by `clearance_m`) at one of them overlaps a box. With `ramped_half` half the
+    draws ramp the perturbation in from none at the oldest pose. Returns (poses, psi in radians,
+    d) or None after `tries` draws."""
+    poses = np.asarray(poses, np.float64)
+    nrm = np.stack([np.sin(poses[:, 2]), -np.cos(poses[:, 2])], 1)
+    whole, ramp_c = np.ones(len(poses)), np.linspace(0.0, 1.0, len(poses))
+    for _ in range(tries):
+        psi = math.radians(rng.uniform(-yaw_max_deg, yaw_max_deg))
+        d = rng.uniform(-offset_max_m, offset_max_m)
+        ramp = (whole if rng.random() < 0.5 else ramp_c) if ramped_half else whole
+        q = poses.copy()
+        q[:, :2] += (d * ramp)[:, None] * nrm
+        q[:, 2] -= psi * ramp
+        if not cars_collide(town, q, clearance_m).any():
+            return q, psi, d
+    return None
+
+
 def junction_perturbed_windows(poses, drive, step, town, town_names, index, n: int, horizon: int,
                                length_m: float, rng: np.random.Generator, context_frames: int = 4,
                                yaw_max_deg: float = 45.0, offset_max_m: float = 1.5,
@@ -317,37 +347,22 @@ def junction_perturbed_windows(poses, drive, step, town, town_names, index, n: i
     poses = np.asarray(poses, np.float64)
     index = np.asarray(index, np.int64)
     tids = np.asarray(town)
-    near = np.zeros(len(index), bool)
-    for tid, name in enumerate(town_names):
-        sel = np.flatnonzero(tids[index] == tid)
-        if len(sel):
-            near[sel] = near_node(poses[index[sel], :2], towns_mod.get_town(name), margin_m)
-    cand = index[near]
+    cand = index[near_node_by_town(poses[index, :2], tids[index], town_names, margin_m)]
     if cand.size == 0:
         raise ValueError("junction_perturbed_windows: no window starts in a junction disc")
     order = rng.permutation(cand)
     offs = np.arange(-(context_frames - 1), 1)
     k = np.arange(horizon + 1)
-    ramp_c = np.linspace(0.0, 1.0, context_frames)
     frames, ctxs, futs = [], [], []
     town_objs = {tid: towns_mod.get_town(name) for tid, name in enumerate(town_names)}
     for f in order:
         if len(frames) >= n:
             break
-        tw = town_objs[int(tids[f])]
-        j = f + offs
-        nrm = np.stack([np.sin(poses[j, 2]), -np.cos(poses[j, 2])], 1)  # right normals of the context poses
-        for _ in range(4):
-            psi = math.radians(rng.uniform(-yaw_max_deg, yaw_max_deg))
-            d = rng.uniform(-offset_max_m, offset_max_m)
-            ramp = np.ones(context_frames) if rng.random() < 0.5 else ramp_c
-            ctx = poses[j].copy()
-            ctx[:, :2] += (d * ramp)[:, None] * nrm
-            ctx[:, 2] -= psi * ramp
-            if not cars_collide(tw, ctx, clearance_m).any():
-                break
-        else:
+        got = draw_clear_perturbation(town_objs[int(tids[f])], poses[f + offs], rng, yaw_max_deg, offset_max_m,
+                                      tries=4, clearance_m=clearance_m, ramped_half=True)
+        if got is None:
             continue
+        ctx, _, d = got
         jf = f + k
         fut = poses[jf].copy()
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fut[:, :2], axis=0), axis=1))])
