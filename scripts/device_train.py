@@ -90,6 +90,10 @@ def parse(argv=None):
     p.add_argument("--finetune-only", action="store_true",
                    help="policy, with --init-from: keep DIR/policy.msgpack as the base (not trained further) "
                         "and train only the per-town fine-tunes from it (--steps policy_ft=N per town)")
+    p.add_argument("--finetune-from-towns", action="store_true",
+                   help="with --finetune-only: each town's fine-tune starts from DIR/policy_<town>.msgpack "
+                        "where DIR (--init-from) has one (a second round on new data), else from the base; "
+                        "the deltas are still stored against the base")
     p.add_argument("--finetune-towns", default=None, metavar="TOWNS",
                    help="comma-separated: fine-tune only these towns (default: every town in the data); the "
                         "data is still collected in all --towns")
@@ -168,6 +172,8 @@ def parse(argv=None):
         args.finetune_towns = ft
     if args.finetune_only and (not args.init_from or args.no_finetune):
         p.error("--finetune-only needs --init-from (the base it fine-tunes) and excludes --no-finetune")
+    if args.finetune_from_towns and not args.finetune_only:
+        p.error("--finetune-from-towns needs --finetune-only")
     if args.augment < 0 or args.augment_repeat < 1 or not 0 < args.augment_yaw_deg < 90:
         p.error("--augment must be >= 0, --augment-repeat >= 1, --augment-yaw-deg in (0, 90)")
     if args.junction_repeat < 1 or args.turn_repeat < 1:
@@ -196,6 +202,21 @@ def warm_start_policy(preset, weights_dir):
     params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy,
                                  weights_dir=weights_dir)
     return tr.cast_floats(params, "float32"), man
+
+
+def town_start(preset, weights_dir, town, base_exact):
+    """(float32 params, manifest record) a second-round fine-tune of `town` starts from:
+    `weights_dir/policy_<town>.msgpack` if there is one, else the base itself."""
+    from vanderer_jax import pretrained
+    from vanderer_jax import weights as W
+    from vanderer_jax.train import trainers as tr
+
+    if not os.path.exists(os.path.join(weights_dir, f"policy_{town}.msgpack")):
+        return base_exact, {"init": "base"}
+    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy, town=town,
+                                 weights_dir=weights_dir)
+    return (tr.cast_floats(params, "float32"),
+            {"init": f"policy_{town}.msgpack", "init_sha256": man.get("sha256")})
 
 
 class Run:
@@ -639,7 +660,10 @@ def main_train(args) -> int:
                     log(f"{kind}_ft: out of time before {town}")
                     break
                 t1 = time.time()
-                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, init=base_exact,
+                start, start_rec = base_exact, {}
+                if kind == "policy" and args.finetune_from_towns:
+                    start, start_rec = town_start(preset, args.init_from, town, base_exact)
+                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, init=start,
                                          town=town, tc=dataclasses.replace(
                                              tc_for(kind), lr=tc_for(kind).lr * tr.FINETUNE_LR_FRAC,
                                              warmup_frac=0.0),
@@ -650,9 +674,12 @@ def main_train(args) -> int:
                 packs[town] = q
                 recon = tr.cast_floats(tr.dequantize_delta(q, base_stored), args.store_dtype)
                 base_on_town = r2.evaluate(base_exact) if r2.evaluate is not None else None
+                if start is not base_exact and r2.evaluate is not None:  # the net this round started from, same drives
+                    start_rec["val_loss_start"] = r2.evaluate(start)
                 infos[town] = common(kind, cfg, r2.info, stored_val(r2, recon),
                                      {"town": town, "base": f"{kind}.msgpack", "encoding": "int8-delta",
-                                      "packed_in": f"{kind}_towns.msgpack", "val_loss_base": base_on_town})
+                                      "packed_in": f"{kind}_towns.msgpack", "val_loss_base": base_on_town,
+                                      **start_rec})
                 log(f"{kind}_{town}: {r2.info['steps']} steps ({r2.info['epochs']} epochs) in "
                     f"{time.time() - t1:.1f}s, loss {r2.info['final_loss']:.4f}, val {r2.info['val_loss']} "
                     f"(base model on this town's held-out drives: {base_on_town})")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -328,6 +329,20 @@ def test_device_script_tiny_outputs_load(tmp_path):
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(shipped),
                                                      jax.tree_util.tree_leaves(kept)))
     assert man3["nets"]["policy_town02"]["val_loss_base"] is not None and "policy_ft" in stdout3
+    # --finetune-from-towns: a second round starts town02 from its own fine-tune, town01 from the base
+    wdir2 = str(tmp_path / "weights2")
+    shutil.copytree(wdir, wdir2)
+    device_train.unpack(out3, str(tmp_path / "weights_ft"))
+    for ext in ("msgpack", "json"):
+        shutil.copy(os.path.join(tmp_path, "weights_ft", f"policy_town02.{ext}"), wdir2)
+        os.remove(os.path.join(wdir2, f"policy_town01.{ext}"))  # no town01 fine-tune: it starts from the base
+    out4, _ = _device_run(tmp_path / "ft2", "policy", ["--vae-from", wdir2, "--init-from", wdir2, "--finetune-only",
+                                                       "--finetune-from-towns", "--finetune-towns", "town01,town02"])
+    man4 = json.load(open(os.path.join(out4, "manifest.json")))
+    t2, t1 = man4["nets"]["policy_town02"], man4["nets"]["policy_town01"]
+    assert t2["init"] == "policy_town02.msgpack" and t1["init"] == "base" and "val_loss_start" not in t1
+    assert t2["init_sha256"] == json.load(open(os.path.join(wdir2, "policy_town02.json")))["sha256"]
+    assert t2["val_loss_start"] is not None and t2["val_loss_start"] != t2["val_loss_base"]
     # a --towns subset against a VAE of other towns fails before collecting, not after
     cmd = [sys.executable, os.path.join(ROOT, "scripts", "device_train.py"), "--preset", "tiny", "--budget-s", "60",
            "--data", str(tmp_path / "sub_data"), "--out", str(tmp_path / "sub_out"), "--towns", "town01",
@@ -336,7 +351,7 @@ def test_device_script_tiny_outputs_load(tmp_path):
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode != 0 and "trained on other towns than --towns town01" in p.stdout + p.stderr
     assert not os.path.exists(tmp_path / "sub_data" / "manifest.json")  # nothing collected
-    for bad in (["--finetune-only"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
+    for bad in (["--finetune-only"], ["--init-from", wdir, "--finetune-from-towns"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
                 ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
                 ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"],
