@@ -91,7 +91,7 @@ def parse(argv=None):
                    help="policy, with --init-from: keep DIR/policy.msgpack as the base (not trained further) "
                         "and train only the per-town fine-tunes from it (--steps policy_ft=N per town)")
     p.add_argument("--finetune-from-towns", action="store_true",
-                   help="with --finetune-only: each town's fine-tune starts from DIR/policy_<town>.msgpack "
+                   help="policy, with --finetune-only: each town's fine-tune starts from DIR/policy_<town>.msgpack "
                         "where DIR (--init-from) has one (a second round on new data), else from the base; "
                         "the deltas are still stored against the base")
     p.add_argument("--finetune-towns", default=None, metavar="TOWNS",

@@ -351,7 +351,8 @@ def test_device_script_tiny_outputs_load(tmp_path):
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode != 0 and "trained on other towns than --towns town01" in p.stdout + p.stderr
     assert not os.path.exists(tmp_path / "sub_data" / "manifest.json")  # nothing collected
-    for bad in (["--finetune-only"], ["--init-from", wdir, "--finetune-from-towns"], ["--finetune-towns", "town09"], ["--towns", "town01", "--finetune-towns", "town02"],
+    for bad in (["--finetune-only"], ["--init-from", wdir, "--finetune-from-towns"], ["--finetune-towns", "town09"],
+                ["--towns", "town01", "--finetune-towns", "town02"],
                 ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
                 ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"],
