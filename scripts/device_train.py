@@ -193,30 +193,25 @@ def vae_covers(vae_manifest: dict, town_hash: str) -> bool:
     return town_hash in {vae_manifest.get("town_hash"), *stamped}
 
 
-def warm_start_policy(preset, weights_dir):
-    """(float32 params, manifest) of `weights_dir/policy.msgpack`, to train on from."""
+def warm_start_policy(preset, weights_dir, town=None):
+    """(float32 params, manifest) of `weights_dir/policy.msgpack` (with `town`: its
+    `policy_<town>.msgpack`), to train on from."""
     from vanderer_jax import pretrained
     from vanderer_jax import weights as W
     from vanderer_jax.train import trainers as tr
 
-    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy,
+    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy, town=town,
                                  weights_dir=weights_dir)
     return tr.cast_floats(params, "float32"), man
 
 
-def town_start(preset, weights_dir, town, base_exact):
-    """(float32 params, manifest record) a second-round fine-tune of `town` starts from:
-    `weights_dir/policy_<town>.msgpack` if there is one, else the base itself."""
-    from vanderer_jax import pretrained
-    from vanderer_jax import weights as W
-    from vanderer_jax.train import trainers as tr
-
+def town_start(preset, weights_dir, town):
+    """(float32 params, manifest record) a second-round fine-tune of `town` starts from
+    `weights_dir/policy_<town>.msgpack`, or (None, {"init": "base"}) where there is none."""
     if not os.path.exists(os.path.join(weights_dir, f"policy_{town}.msgpack")):
-        return base_exact, {"init": "base"}
-    params, man = W.load_weights("policy", pretrained.param_templates(preset, "random").policy, town=town,
-                                 weights_dir=weights_dir)
-    return (tr.cast_floats(params, "float32"),
-            {"init": f"policy_{town}.msgpack", "init_sha256": man.get("sha256")})
+        return None, {"init": "base"}
+    params, man = warm_start_policy(preset, weights_dir, town)
+    return params, {"init": f"policy_{town}.msgpack", "init_sha256": man.get("sha256")}
 
 
 class Run:
@@ -660,10 +655,10 @@ def main_train(args) -> int:
                     log(f"{kind}_ft: out of time before {town}")
                     break
                 t1 = time.time()
-                start, start_rec = base_exact, {}
+                start, start_rec = None, {}
                 if kind == "policy" and args.finetune_from_towns:
-                    start, start_rec = town_start(preset, args.init_from, town, base_exact)
-                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, init=start,
+                    start, start_rec = town_start(preset, args.init_from, town)
+                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, init=base_exact if start is None else start,
                                          town=town, tc=dataclasses.replace(
                                              tc_for(kind), lr=tc_for(kind).lr * tr.FINETUNE_LR_FRAC,
                                              warmup_frac=0.0),
@@ -674,7 +669,7 @@ def main_train(args) -> int:
                 packs[town] = q
                 recon = tr.cast_floats(tr.dequantize_delta(q, base_stored), args.store_dtype)
                 base_on_town = r2.evaluate(base_exact) if r2.evaluate is not None else None
-                if start is not base_exact and r2.evaluate is not None:  # the net this round started from, same drives
+                if start is not None and r2.evaluate is not None:  # the net this round started from, same drives
                     start_rec["val_loss_start"] = r2.evaluate(start)
                 infos[town] = common(kind, cfg, r2.info, stored_val(r2, recon),
                                      {"town": town, "base": f"{kind}.msgpack", "encoding": "int8-delta",
