@@ -658,7 +658,8 @@ def main_train(args) -> int:
                 start, start_rec = None, {}
                 if kind == "policy" and args.finetune_from_towns:
                     start, start_rec = town_start(preset, args.init_from, town)
-                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape, init=base_exact if start is None else start,
+                r2 = tr.train_policy_net(kind, train, val, obs_tr, obs_va, cfg, latent_shape,
+                                         init=base_exact if start is None else start,
                                          town=town, tc=dataclasses.replace(
                                              tc_for(kind), lr=tc_for(kind).lr * tr.FINETUNE_LR_FRAC,
                                              warmup_frac=0.0),
