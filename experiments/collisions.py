@@ -74,9 +74,17 @@ def box_gaps_fn():
     return jax.jit(jax.vmap(_rect_gaps, in_axes=(0, None, None)))
 
 
-def plan_poses(start_pose, plan_robot, n_exec: int) -> np.ndarray:
-    """Footprint poses along the executed part of the plan (from the car), every PLAN_STEP_M."""
-    pts = np.concatenate([[start_pose[:2]], J.robot_to_world(start_pose, np.asarray(plan_robot[:n_exec], np.float64))])
+def plan_poses(start_pose, plan_robot, n_exec: int, env_cfg=None) -> np.ndarray:
+    """Footprint poses along the executed part of the plan (from the car), every PLAN_STEP_M: the
+    path the env's PID is told to follow (`EnvConfig.tracking`: straight between the waypoints, or
+    the spline through them)."""
+    local = np.asarray(plan_robot[:n_exec], np.float64)
+    if env_cfg is not None and env_cfg.tracking == "spline":
+        from vanderer_jax.env.controller import hermite_targets
+
+        local = np.asarray(hermite_targets(np.asarray(plan_robot, np.float32), n_exec, env_cfg.spline_points),
+                           np.float64)
+    pts = np.concatenate([[start_pose[:2]], J.robot_to_world(start_pose, local)])
     out = []
     for a, b in zip(pts[:-1], pts[1:]):
         d = b - a
@@ -135,7 +143,8 @@ def contact_spans(sub_onsets: np.ndarray, sub_contact: np.ndarray) -> list[tuple
     return [(int(a), a + np.flatnonzero(hit[a:b])) for a, b in zip(on, ends)]
 
 
-def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec, sub_contact=None):
+def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec, sub_contact=None,
+             env_cfg=None):
     """One row per onset of one run: (calls, 3), (calls, H, 2), (calls, S, 3), (calls, S) in."""
     from vanderer_jax.env import towns as T
 
@@ -165,7 +174,7 @@ def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half,
         y0, y1 = float(start_poses[c, 2]), float(sub_poses[c, -1, 2])
         turn = math.degrees(math.atan2(math.sin(y1 - y0), math.cos(y1 - y0)))
         motion = "left turn" if turn > TURN_DEG else ("right turn" if turn < -TURN_DEG else "straight")
-        pp = plan_poses(np.asarray(start_poses[c], np.float64), np.asarray(plans[c], np.float64), n_exec)
+        pp = plan_poses(np.asarray(start_poses[c], np.float64), np.asarray(plans[c], np.float64), n_exec, env_cfg)
         g = np.asarray(gaps_fn(pp, car_half, boxes[b:b + 1]))[:, 0]
         rows.append({"call": int(c), "substep": int(s), "what": what, "where": where, "motion": motion,
                      "turn_deg": round(turn, 1), "fault": "plan" if (g < 0).any() else "tracking",
@@ -266,7 +275,7 @@ def main(argv=None):
         town = towns.get_town(town_name)
         for i, seed in enumerate(seeds):
             r = classify(town, rec[0][i], rec[1][i], rec[2][i], rec[3][i], gaps_fn, env._car_half,
-                         cfg.env.exec_waypoints, rec[4][i])
+                         cfg.env.exec_waypoints, rec[4][i], cfg.env)
             for x in r:
                 x.update(town=town_name, seed=seed)
             rows += r

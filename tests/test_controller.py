@@ -108,3 +108,26 @@ def test_begin_call_keeps_speed_and_params_from_config():
         C.params_from_config(EnvConfig(cruise_speed=7.0, max_speed=6.0))
     with pytest.raises(ValueError, match="waypoints"):
         C.pid_control(p, st, jnp.zeros(3), 0.0, jnp.zeros((4, 3)), DT)
+
+
+def test_hermite_targets_follow_the_arc_the_waypoints_sample():
+    """Through waypoints 5 m apart on a 6 m-radius arc the spline cuts the arc by at most 0.35 m
+    from the car to the first waypoint (the chord: 0.51 m) and 0.1 m after it; its ends are the
+    waypoints."""
+    R = 6.0
+    th = np.arange(1, 9) * 5.0 / R
+    wps = np.stack([R * np.sin(th), R * (1 - np.cos(th))], -1).astype(np.float32)
+    c = np.asarray(C.hermite_targets(jnp.asarray(wps), 2, 5))
+    assert c.shape == (10, 2)
+    np.testing.assert_allclose(c[[4, 9]], wps[:2], atol=1e-5)
+    off = np.hypot(c[:, 0], c[:, 1] - R) - R
+    assert np.abs(off[:5]).max() < 0.35 and np.abs(off[5:]).max() < 0.1
+    mid_chord = wps[0] / 2
+    assert R - np.hypot(mid_chord[0], mid_chord[1] - R) > 0.5
+    # on a straight lane the targets are the segment's points
+    straight = np.stack([np.arange(1, 9) * 5.0, np.zeros(8)], -1).astype(np.float32)
+    np.testing.assert_allclose(C.hermite_targets(jnp.asarray(straight), 2, 5)[:, 0], np.arange(1, 11), atol=1e-5)
+    with pytest.raises(ValueError, match="n_exec"):
+        C.hermite_targets(jnp.asarray(wps), 9, 5)
+    with pytest.raises(ValueError):
+        EnvConfig(tracking="bezier")

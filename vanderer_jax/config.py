@@ -31,6 +31,9 @@ SAMPLERS = ("ddim", "ddpm")
 # (its working set stays in cache: the fast way on CPU), "vmap" as one wide array (GPU/TPU),
 # "auto" sequential on the CPU backend and vmap elsewhere
 BATCH_RENDERS = ("auto", "sequential", "vmap")
+# how the env's PID follows a plan: straight at its executed waypoints, or along a C1 curve
+# through them (env/controller.hermite_targets)
+TRACKINGS = ("waypoints", "spline")
 
 
 def parse_cost_spec(spec: str) -> dict:
@@ -376,12 +379,16 @@ class EnvConfig:
     contact_boxes: int = 4  # nearest collision proxies given to MJX's narrow phase per step
     num_start_poses: int = 128  # lane start poses per town that reset() draws from
     batch_render: str = "auto"  # how a vmapped batch of frames is rendered (BATCH_RENDERS)
+    tracking: str = "waypoints"  # what the PID steers at (TRACKINGS)
+    spline_points: int = 5  # tracking="spline": targets per executed waypoint segment (~1 m apart)
 
     def __post_init__(self):
         _check_types(self)
         _positive(self, "image_size", "fov_deg", "sim_dt", "substeps", "cruise_speed", "max_speed",
                   "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k",
-                  "max_accel", "max_decel", "contact_boxes", "num_start_poses")
+                  "max_accel", "max_decel", "contact_boxes", "num_start_poses", "spline_points")
+        _check(self.tracking in TRACKINGS,
+               f"EnvConfig.tracking must be one of {TRACKINGS}, got {self.tracking!r}")
         _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")
         _check(self.batch_render in BATCH_RENDERS,
                f"EnvConfig.batch_render must be one of {BATCH_RENDERS}, got {self.batch_render!r}")

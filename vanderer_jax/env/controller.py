@@ -208,6 +208,39 @@ def pid_control(params: PIDParams, state: PIDState, pose: jax.Array, speed: jax.
     return cmd, new
 
 
+def hermite_targets(waypoints: jax.Array, n_exec: int, points_per_segment: int) -> jax.Array:
+    """Dense targets along a C1 curve through the executed waypoints (robot frame in and out).
+
+    A cubic Hermite spline from the car (the origin, leaving along its heading +x) through
+    `waypoints[:n_exec]`, with Catmull-Rom tangents at the waypoints (central differences of the
+    whole plan, one-sided at its last point): `points_per_segment` points per segment, the segment's
+    end included, `(n_exec * points_per_segment, 2)`. Tracked by `pid_control`, the car follows the
+    curve the plan samples instead of heading straight at a waypoint 5 m away and cutting the turn
+    by the chord's sagitta (0.4-0.9 m at the towns' 4-8 m junction radii).
+    """
+    wps = jnp.asarray(waypoints, jnp.float32)
+    if wps.ndim != 2 or wps.shape[-1] != 2:
+        raise ValueError(f"hermite_targets: waypoints must be (H, 2), got {wps.shape}")
+    h = wps.shape[0]
+    if not 1 <= n_exec <= h:
+        raise ValueError(f"hermite_targets: n_exec={n_exec} must be in [1, {h}]")
+    if points_per_segment < 1:
+        raise ValueError(f"hermite_targets: points_per_segment={points_per_segment} must be >= 1")
+    pts = jnp.concatenate([jnp.zeros((1, 2), jnp.float32), wps], 0)  # (H + 1, 2), the car first
+    first = pts[1] - pts[0]  # the car is the first point: a Catmull-Rom end tangent along the chord
+    inner = 0.5 * (pts[2:] - pts[:-2])
+    last = pts[-1:] - pts[-2:-1]
+    tangents = jnp.concatenate([first[None], inner, last], 0)  # (H + 1, 2)
+    u = jnp.arange(1, points_per_segment + 1, dtype=jnp.float32) / points_per_segment
+    h00, h10 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u
+    h01, h11 = -2 * u**3 + 3 * u**2, u**3 - u**2
+    p0, p1 = pts[:n_exec], pts[1:n_exec + 1]
+    m0, m1 = tangents[:n_exec], tangents[1:n_exec + 1]
+    curve = (h00[None, :, None] * p0[:, None] + h10[None, :, None] * m0[:, None]
+             + h01[None, :, None] * p1[:, None] + h11[None, :, None] * m1[:, None])
+    return curve.reshape(n_exec * points_per_segment, 2)
+
+
 def unicycle_step(pose: jax.Array, cmd: jax.Array, dt: float | jax.Array) -> jax.Array:
     """Ideal kinematics of a world-frame command (for tests and the expert's previews)."""
     return pose + dt * cmd
