@@ -143,6 +143,17 @@ def contact_spans(sub_onsets: np.ndarray, sub_contact: np.ndarray) -> list[tuple
     return [(int(a), a + np.flatnonzero(hit[a:b])) for a, b in zip(on, ends)]
 
 
+def hit_side(pose, box) -> str:
+    """Which side of the car the box is on: 'left' or 'right' of its heading, judged at the box's
+    point nearest the car's centre (boxes are (x, y, z, half x, half y, half z, yaw))."""
+    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
+    d = np.asarray(pose[:2], np.float64) - np.asarray(box[:2], np.float64)
+    local = np.clip([c * d[0] + s * d[1], -s * d[0] + c * d[1]], -np.asarray(box[3:5]), np.asarray(box[3:5]))
+    near = np.asarray(box[:2], np.float64) + [c * local[0] - s * local[1], s * local[0] + c * local[1]]
+    v = near - np.asarray(pose[:2], np.float64)
+    return "left" if math.cos(pose[2]) * v[1] - math.sin(pose[2]) * v[0] > 0 else "right"
+
+
 def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec, sub_contact=None,
              env_cfg=None):
     """One row per onset of one run: (calls, 3), (calls, H, 2), (calls, S, 3), (calls, S) in."""
@@ -174,10 +185,12 @@ def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half,
         y0, y1 = float(start_poses[c, 2]), float(sub_poses[c, -1, 2])
         turn = math.degrees(math.atan2(math.sin(y1 - y0), math.cos(y1 - y0)))
         motion = "left turn" if turn > TURN_DEG else ("right turn" if turn < -TURN_DEG else "straight")
+        side = hit_side(pose, boxes[b])
         pp = plan_poses(np.asarray(start_poses[c], np.float64), np.asarray(plans[c], np.float64), n_exec, env_cfg)
         g = np.asarray(gaps_fn(pp, car_half, boxes[b:b + 1]))[:, 0]
         rows.append({"call": int(c), "substep": int(s), "what": what, "where": where, "motion": motion,
                      "turn_deg": round(turn, 1), "fault": "plan" if (g < 0).any() else "tracking",
+                     "side": side,
                      "contact_steps": int(len(held)), "contact_calls": round(len(held) / n_sub, 2),
                      "slip_deg_median": round(float(np.median(slip[held])), 1) if len(held) else 0.0,
                      "xy": np.round(pose[:2].astype(np.float64), 2).tolist()})
@@ -203,6 +216,17 @@ def markdown(rows, per_run, args, info) -> str:
     table("where", "where")
     table("the call's motion", "motion")
     table("whose fault (plan: the plan itself overlaps the box; tracking: the plan is clear of it)", "fault")
+    turns = [r for r in rows if r["motion"] != "straight"]
+    if rows and "side" in rows[0]:
+        # in a left turn the inner side is the left: a hit there cuts the corner, a hit on the
+        # right runs wide
+        lines.extend(["| the call's motion | box on the car's left | on its right |", "|---|---|---|"])
+        for m in ("left turn", "straight", "right turn"):
+            rs = [r for r in rows if r["motion"] == m]
+            lines.append(f"| {m} | {sum(r['side'] == 'left' for r in rs)} | {sum(r['side'] == 'right' for r in rs)} |")
+        inner = sum((r["side"] == "left") == (r["motion"] == "left turn") for r in turns)
+        lines.extend(["", f"In turns, {inner} of {len(turns)} onsets hit the inner side (the corner cut), "
+                      f"{len(turns) - inner} the outer (the turn run wide).", ""])
     contact = sum(r["contact_steps"] for r in per_run)
     steps = sum(r["sim_steps"] for r in per_run)
     n_sub = max(steps // max(calls, 1), 1)  # simulation steps per call
