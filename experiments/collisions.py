@@ -35,6 +35,8 @@ import sys
 import time
 from collections import Counter
 
+import jax
+import mujoco
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -203,7 +205,8 @@ def markdown(rows, per_run, args, info) -> str:
     lines = [f"# Collision onsets: `{args.method}`, {args.preset} preset{', ' + args.tag if args.tag else ''}", "",
              f"{len(per_run)} runs (towns {args.towns}; seeds {args.seeds}) x {args.calls} policy calls = {calls} "
              f"calls; {len(rows)} collision onsets; PF {pf:.2f} % (mean over runs). Overrides: "
-             f"{', '.join(args.override) or 'none'}. Wall time {info['seconds']:.0f} s.", ""]
+             f"{', '.join(args.override) or 'none'}. Wall time {info['seconds']:.0f} s"
+             + (f" (jax {info['jax']}, mujoco {info['mujoco']})." if "jax" in info else "."), ""]
 
     def table(title, key):
         cnt = Counter(r[key] for r in rows)
@@ -311,7 +314,8 @@ def main(argv=None):
             assert abs(100 * np.mean(rec[4][i]) - float(metrics["contact_percent"][i])) < 1e-3
             # the env's own count: every onset it recorded is classified here
             assert len(r) == int(metrics["collisions"][i]), (len(r), metrics["collisions"][i])
-    info = {"seconds": time.time() - t0}
+    # a run's trajectory depends on the libraries (and the batch) it ran with: record them
+    info = {"seconds": time.time() - t0, "jax": jax.__version__, "mujoco": mujoco.__version__}
     write_report(f"{args.out}_{args.method}_{args.preset}" + (f"_{args.tag}" if args.tag else ""),
                  markdown(rows, per_run, args, info),
                  {"args": vars(args), "info": info, "runs": per_run, "onsets": rows})

@@ -131,3 +131,24 @@ def test_hermite_targets_follow_the_arc_the_waypoints_sample():
         C.hermite_targets(jnp.asarray(wps), 9, 5)
     with pytest.raises(ValueError):
         EnvConfig(tracking="bezier")
+
+
+def test_reach_radius_from_config_cuts_the_corner_further_inside():
+    """`EnvConfig.reach_radius` reaches the PID; a larger one moves on to the next waypoint
+    earlier, so the car passes a 90-degree corner further inside (from the corner point, into
+    x < 20, y > 0); one below the stop radius is refused."""
+    a = np.stack([np.arange(1, 5) * 5.0, np.zeros(4)], -1)
+    b = np.stack([np.full(4, 20.0), np.arange(1, 5) * 5.0], -1)
+    wps = np.concatenate([a, b])
+    gaps = {}
+    for r in (1.5, 4.0):
+        p = C.params_from_config(EnvConfig(reach_radius=r))
+        assert p.reach_radius == r
+        pose, *_ = _drive(p, wps, [0.0, 0.0, 0.0], 400)
+        d = pose[:, :2] - np.array([20.0, 0.0])
+        i = np.argmin(np.linalg.norm(d, axis=-1))
+        assert d[i, 0] < 0 and d[i, 1] > 0  # the closest pass is on the inner side
+        gaps[r] = np.linalg.norm(d[i])
+    assert gaps[4.0] > gaps[1.5] + 0.5
+    with pytest.raises(ValueError, match="stop_radius"):
+        C.params_from_config(EnvConfig(reach_radius=0.2))

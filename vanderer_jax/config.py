@@ -376,6 +376,7 @@ class EnvConfig:
     render_k: int = 64  # nearest boxes considered per frame
     max_accel: float = 3.0  # m/s^2, PID throttle limit
     max_decel: float = 6.0  # m/s^2, PID brake limit
+    reach_radius: float = 1.5  # m, the PID moves on to the next waypoint this close to one
     contact_boxes: int = 4  # nearest collision proxies given to MJX's narrow phase per step
     num_start_poses: int = 128  # lane start poses per town that reset() draws from
     batch_render: str = "auto"  # how a vmapped batch of frames is rendered (BATCH_RENDERS)
@@ -386,7 +387,7 @@ class EnvConfig:
         _check_types(self)
         _positive(self, "image_size", "fov_deg", "sim_dt", "substeps", "cruise_speed", "max_speed",
                   "exec_waypoints", "cell_size", "fog_distance", "far_clip", "render_k",
-                  "max_accel", "max_decel", "contact_boxes", "num_start_poses", "spline_points")
+                  "max_accel", "max_decel", "reach_radius", "contact_boxes", "num_start_poses", "spline_points")
         _check(self.tracking in TRACKINGS,
                f"EnvConfig.tracking must be one of {TRACKINGS}, got {self.tracking!r}")
         _check(self.fov_deg < 180, "EnvConfig.fov_deg must be < 180")

@@ -73,7 +73,7 @@ def params_from_config(cfg, **overrides) -> PIDParams:
     """PIDParams from an `EnvConfig` (cruise/max speed, yaw rate, accelerations if present)."""
     kw = dict(cruise_speed=float(cfg.cruise_speed), max_speed=float(cfg.max_speed),
               max_yaw_rate=float(cfg.max_yaw_rate))
-    for name in ("max_accel", "max_decel"):
+    for name in ("max_accel", "max_decel", "reach_radius"):
         if hasattr(cfg, name):
             kw[name] = float(getattr(cfg, name))
     kw.update(overrides)
