@@ -145,15 +145,21 @@ def contact_spans(sub_onsets: np.ndarray, sub_contact: np.ndarray) -> list[tuple
     return [(int(a), a + np.flatnonzero(hit[a:b])) for a, b in zip(on, ends)]
 
 
+def left_of(poses, boxes) -> np.ndarray:
+    """(n, m) bool: whether box j lies left of pose i's heading, judged at the box's point nearest
+    the pose's centre (poses (n, 3) [x, y, yaw]; boxes (m, 7): x, y, z, half x, half y, half z, yaw)."""
+    poses, boxes = np.asarray(poses, np.float64), np.asarray(boxes, np.float64)
+    c, s = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    d = poses[:, None, :2] - boxes[None, :, :2]  # (n, m, 2), in the world frame
+    lx = np.clip(c * d[..., 0] + s * d[..., 1], -boxes[:, 3], boxes[:, 3])  # in the box frame, clipped
+    ly = np.clip(-s * d[..., 0] + c * d[..., 1], -boxes[:, 4], boxes[:, 4])
+    v = boxes[None, :, :2] + np.stack([c * lx - s * ly, s * lx + c * ly], -1) - poses[:, None, :2]
+    return np.cos(poses[:, None, 2]) * v[..., 1] - np.sin(poses[:, None, 2]) * v[..., 0] > 0
+
+
 def hit_side(pose, box) -> str:
-    """Which side of the car the box is on: 'left' or 'right' of its heading, judged at the box's
-    point nearest the car's centre (boxes are (x, y, z, half x, half y, half z, yaw))."""
-    c, s = math.cos(float(box[6])), math.sin(float(box[6]))
-    d = np.asarray(pose[:2], np.float64) - np.asarray(box[:2], np.float64)
-    local = np.clip([c * d[0] + s * d[1], -s * d[0] + c * d[1]], -np.asarray(box[3:5]), np.asarray(box[3:5]))
-    near = np.asarray(box[:2], np.float64) + [c * local[0] - s * local[1], s * local[0] + c * local[1]]
-    v = near - np.asarray(pose[:2], np.float64)
-    return "left" if math.cos(pose[2]) * v[1] - math.sin(pose[2]) * v[0] > 0 else "right"
+    """Which side of the car the box is on: 'left' or 'right' of its heading (`left_of`)."""
+    return "left" if left_of(np.asarray(pose)[None], np.asarray(box)[None])[0, 0] else "right"
 
 
 def classify(town, start_poses, plans, sub_poses, sub_onsets, gaps_fn, car_half, n_exec, sub_contact=None,

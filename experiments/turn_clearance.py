@@ -55,6 +55,16 @@ def route_poses(state: J.ApproachState, e: int, arc_scale: float) -> np.ndarray:
     return np.concatenate([pl, np.arctan2(d[:, 1], d[:, 0])[:, None]], 1).astype(np.float32)
 
 
+def side_gaps(gaps_fn, poses, car_half, boxes) -> dict:
+    """The smallest gap to a box on the car's left and on its right (m; inf where none is)."""
+    from collisions import left_of
+
+    g = np.asarray(gaps_fn(poses, car_half, boxes), np.float64)  # (poses, boxes)
+    left = left_of(poses, boxes)
+    return {"left": float(np.min(g, initial=np.inf, where=left)),
+            "right": float(np.min(g, initial=np.inf, where=~left))}
+
+
 def measure(states, arc_scale, gaps_fn, car_half):
     from collisions import plan_poses
 
@@ -66,9 +76,12 @@ def measure(states, arc_scale, gaps_fn, car_half):
             plans = JE.expert_route_plans(st, arc_tangent_scale=arc_scale)
             for e, plan in enumerate(plans):
                 fp = plan_poses(np.asarray(st.pose, np.float64), np.asarray(plan, np.float64), len(plan))
+                pg, rg = side_gaps(gaps_fn, fp, car_half, near), side_gaps(gaps_fn, route_poses(st, e, arc_scale),
+                                                                            car_half, near)
                 rows.append({"town": town, "class": JE.exit_class(st, e),
-                             "plan_gap": float(np.asarray(gaps_fn(fp, car_half, near)).min()),
-                             "route_gap": float(np.asarray(gaps_fn(route_poses(st, e, arc_scale), car_half, near)).min())})
+                             "plan_gap": min(pg.values()), "route_gap": min(rg.values()),
+                             **{f"{k}_gap_{side}": v[side] for k, v in (("plan", pg), ("route", rg))
+                                for side in ("left", "right")}})
     return rows
 
 
@@ -113,6 +126,22 @@ def main(argv=None):
             for c in CLASSES:
                 sc = [r for r in sel if r["class"] == c]
                 cells += [summary(sc, "plan_gap"), summary(sc, "route_gap")]
+            lines.append(f"| {town} | " + " | ".join(cells) + " |")
+        lines.append("")
+        # which side the room is short on: in a left turn the inner side is the car's left (the
+        # corner cut), the outer its right (the turn run wide); a right turn the other way round
+        lines += ["Gap to the inner side / the outer side of the turn (median, m; straight: left / right):", "",
+                  "| town | " + " | ".join(f"{c} plan | {c} route" for c in CLASSES) + " |",
+                  "|---|" + "---|" * (2 * len(CLASSES))]
+        for town in town_names + ["pooled"]:
+            sel = [r for r in rows if town == "pooled" or r["town"] == town]
+            cells = []
+            for c in CLASSES:
+                inner, outer = ("right", "left") if c == "right" else ("left", "right")
+                sc = [r for r in sel if r["class"] == c]
+                for k in ("plan", "route"):
+                    cells.append(" / ".join(f"{np.median([r[f'{k}_gap_{side}'] for r in sc]):.2f}" if sc else "-"
+                                            for side in (inner, outer)))
             lines.append(f"| {town} | " + " | ".join(cells) + " |")
         lines.append("")
     lines.append(f"Wall time {time.time() - t0:.0f} s.")
