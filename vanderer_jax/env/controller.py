@@ -211,12 +211,14 @@ def pid_control(params: PIDParams, state: PIDState, pose: jax.Array, speed: jax.
 def hermite_targets(waypoints: jax.Array, n_exec: int, points_per_segment: int) -> jax.Array:
     """Dense targets along a C1 curve through the executed waypoints (robot frame in and out).
 
-    A cubic Hermite spline from the car (the origin, leaving along its heading +x) through
-    `waypoints[:n_exec]`, with Catmull-Rom tangents at the waypoints (central differences of the
-    whole plan, one-sided at its last point): `points_per_segment` points per segment, the segment's
-    end included, `(n_exec * points_per_segment, 2)`. Tracked by `pid_control`, the car follows the
-    curve the plan samples instead of heading straight at a waypoint 5 m away and cutting the turn
-    by the chord's sagitta (0.4-0.9 m at the towns' 4-8 m junction radii).
+    A cubic Hermite spline from the car (the origin) through `waypoints[:n_exec]`, with
+    Catmull-Rom tangents: central differences of the whole plan at the waypoints, one-sided at
+    its ends (at the car, the chord to the first waypoint): `points_per_segment` points per
+    segment, the segment's end included, `(n_exec * points_per_segment, 2)`. Tracked by
+    `pid_control`, the car follows the curve the plan samples instead of heading straight at a
+    waypoint 5 m away and cutting the turn by the chord's sagitta (0.4-0.9 m at the towns' 4-8 m
+    junction radii); with the shipped policy, whose left turns run wide, that cut is what keeps
+    the car off the outer curb (docs/results.md, "Left turns run wide").
     """
     wps = jnp.asarray(waypoints, jnp.float32)
     if wps.ndim != 2 or wps.shape[-1] != 2:
