@@ -92,6 +92,25 @@ def summary(rows, key):
     return f"{np.median(g):.2f} ({np.percentile(g, 10):.2f}, {(g < 0.5).mean():.2f})"
 
 
+def side_cell(sc, k) -> str:
+    """'inner / outer' median gaps of the routes sc (k: 'plan' or 'route')."""
+    if not sc:
+        return "-"
+    sides = ("right", "left") if sc[0]["class"] == "right" else ("left", "right")
+    return " / ".join(f"{np.median([r[f'{k}_gap_{side}'] for r in sc]):.2f}" for side in sides)
+
+
+def class_table(rows, town_names, cell) -> list[str]:
+    """A town x (exit class, plan/route) markdown table, `cell(routes, 'plan' | 'route')` each."""
+    lines = ["| town | " + " | ".join(f"{c} plan | {c} route" for c in CLASSES) + " |",
+             "|---|" + "---|" * (2 * len(CLASSES))]
+    for town in town_names + ["pooled"]:
+        sel = [r for r in rows if town == "pooled" or r["town"] == town]
+        cells = [cell([r for r in sel if r["class"] == c], k) for c in CLASSES for k in ("plan", "route")]
+        lines.append(f"| {town} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def main(argv=None):
     args = parse_args(argv)
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -117,33 +136,12 @@ def main(argv=None):
     for scale in scales:
         rows = measure(states, scale, gaps_fn, env._car_half)
         out[str(scale)] = rows
-        lines += [f"Junction-arc tangent scale {scale:g}" + (" (the data's)" if scale == 0.9 else "") + ":", "",
-                  "| town | " + " | ".join(f"{c} plan | {c} route" for c in CLASSES) + " |",
-                  "|---|" + "---|" * (2 * len(CLASSES))]
-        for town in town_names + ["pooled"]:
-            sel = [r for r in rows if town == "pooled" or r["town"] == town]
-            cells = []
-            for c in CLASSES:
-                sc = [r for r in sel if r["class"] == c]
-                cells += [summary(sc, "plan_gap"), summary(sc, "route_gap")]
-            lines.append(f"| {town} | " + " | ".join(cells) + " |")
-        lines.append("")
+        lines += [f"Junction-arc tangent scale {scale:g}" + (" (the data's)" if scale == 0.9 else "") + ":", ""]
+        lines += class_table(rows, town_names, lambda sc, k: summary(sc, f"{k}_gap"))
         # which side the room is short on: in a left turn the inner side is the car's left (the
         # corner cut), the outer its right (the turn run wide); a right turn the other way round
-        lines += ["Gap to the inner side / the outer side of the turn (median, m; straight: left / right):", "",
-                  "| town | " + " | ".join(f"{c} plan | {c} route" for c in CLASSES) + " |",
-                  "|---|" + "---|" * (2 * len(CLASSES))]
-        for town in town_names + ["pooled"]:
-            sel = [r for r in rows if town == "pooled" or r["town"] == town]
-            cells = []
-            for c in CLASSES:
-                inner, outer = ("right", "left") if c == "right" else ("left", "right")
-                sc = [r for r in sel if r["class"] == c]
-                for k in ("plan", "route"):
-                    cells.append(" / ".join(f"{np.median([r[f'{k}_gap_{side}'] for r in sc]):.2f}" if sc else "-"
-                                            for side in (inner, outer)))
-            lines.append(f"| {town} | " + " | ".join(cells) + " |")
-        lines.append("")
+        lines += ["Gap to the inner side / the outer side of the turn (median, m; straight: left / right):", ""]
+        lines += class_table(rows, town_names, side_cell)
     lines.append(f"Wall time {time.time() - t0:.0f} s.")
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w") as f:

@@ -292,6 +292,22 @@ def test_contact_spans_and_slip():
     assert C.hit_side(np.array([0.0, 0.0, -np.pi / 2]), yawed) == "left"
 
 
+def test_turn_clearance_splits_the_gap_by_side():
+    """`side_gaps`: a car driving +x with a curb box 1 m right of its footprint and another 3 m
+    left of it gets 1 m on the right and 3 m on the left; `side_cell` reads a right turn's inner
+    side as the right."""
+    import turn_clearance as TC
+    from collisions import box_gaps_fn
+
+    half = np.array([2.1, 0.9], np.float32)
+    poses = np.stack([np.linspace(0, 10, 21), np.zeros(21), np.zeros(21)], -1).astype(np.float32)
+    boxes = np.array([[5.0, -2.4, 0, 20.0, 0.5, 0.5, 0.0], [5.0, 4.4, 0, 20.0, 0.5, 0.5, 0.0]], np.float32)
+    g = TC.side_gaps(box_gaps_fn(), poses, half, boxes)
+    assert abs(g["right"] - 1.0) < 1e-3 and abs(g["left"] - 3.0) < 1e-3
+    rows = [{"class": "right", "plan_gap_left": 3.0, "plan_gap_right": 1.0}]
+    assert TC.side_cell(rows, "plan") == "1.00 / 3.00"
+
+
 def test_curb_recovery_geometry():
     import curb_recovery as CR
 
