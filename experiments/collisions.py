@@ -80,12 +80,11 @@ def plan_poses(start_pose, plan_robot, n_exec: int, env_cfg=None) -> np.ndarray:
     """Footprint poses along the executed part of the plan (from the car), every PLAN_STEP_M: the
     path the env's PID is told to follow (`EnvConfig.tracking`: straight between the waypoints, or
     the spline through them)."""
-    local = np.asarray(plan_robot[:n_exec], np.float64)
-    if env_cfg is not None and env_cfg.tracking == "spline":
-        from vanderer_jax.env.controller import hermite_targets
+    from vanderer_jax.env.controller import tracked_targets
 
-        local = np.asarray(hermite_targets(np.asarray(plan_robot, np.float32), n_exec, env_cfg.spline_points),
-                           np.float64)
+    plan = np.asarray(plan_robot, np.float64)
+    local = plan[:n_exec] if env_cfg is None else np.asarray(
+        tracked_targets(plan, n_exec, env_cfg.tracking, env_cfg.spline_points), np.float64)
     pts = np.concatenate([[start_pose[:2]], J.robot_to_world(start_pose, local)])
     out = []
     for a, b in zip(pts[:-1], pts[1:]):
@@ -225,8 +224,8 @@ def markdown(rows, per_run, args, info) -> str:
     table("where", "where")
     table("the call's motion", "motion")
     table("whose fault (plan: the plan itself overlaps the box; tracking: the plan is clear of it)", "fault")
-    turns = [r for r in rows if r["motion"] != "straight"]
     if rows and "side" in rows[0]:
+        turns = [r for r in rows if r["motion"] != "straight"]
         # in a left turn the inner side is the left: a hit there cuts the corner, a hit on the
         # right runs wide
         lines.extend(["| the call's motion | box on the car's left | on its right |", "|---|---|---|"])

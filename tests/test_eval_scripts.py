@@ -281,6 +281,11 @@ def test_contact_spans_and_slip():
     # a body yawed 30 degrees right of its motion along +x slips +30; standing still counts 0
     poses = np.array([[0, 0, -np.pi / 6], [1, 0, -np.pi / 6], [1, 0, -np.pi / 6]])
     np.testing.assert_allclose(C.slip_deg(poses), [0.0, 30.0, 0.0], atol=1e-9)
+
+
+def test_hit_side():
+    import collisions as C
+
     # a long box along x, 2 m above a car heading +x, is on its left; heading -x, on its right;
     # a box yawed 90 degrees whose long side reaches over the car's path ahead is judged at its
     # nearest point, which lies right of a car heading +y

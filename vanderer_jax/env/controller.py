@@ -243,6 +243,14 @@ def hermite_targets(waypoints: jax.Array, n_exec: int, points_per_segment: int) 
     return curve.reshape(n_exec * points_per_segment, 2)
 
 
+def tracked_targets(waypoints, n_exec: int, tracking: str = "waypoints", points_per_segment: int = 5):
+    """The robot-frame targets the PID follows for one plan (`EnvConfig.tracking`): its first
+    `n_exec` waypoints, or, for "spline", `hermite_targets` through them."""
+    if tracking == "spline":
+        return hermite_targets(waypoints, n_exec, points_per_segment)
+    return waypoints[:n_exec]
+
+
 def unicycle_step(pose: jax.Array, cmd: jax.Array, dt: float | jax.Array) -> jax.Array:
     """Ideal kinematics of a world-frame command (for tests and the expert's previews)."""
     return pose + dt * cmd

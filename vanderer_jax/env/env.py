@@ -335,11 +335,7 @@ class VandererEnv(Env):
         dt = self.cfg.sim_dt
         pose0 = self._pose(core.data)
         n_exec = min(self.cfg.exec_waypoints, wps.shape[0])
-        if self.cfg.tracking == "spline":
-            local = ctl.hermite_targets(wps, n_exec, self.cfg.spline_points)
-        else:
-            local = wps[:n_exec]
-        targets = ctl.robot_to_world(pose0, local)
+        targets = ctl.robot_to_world(pose0, ctl.tracked_targets(wps, n_exec, self.cfg.tracking, self.cfg.spline_points))
         # non-finite waypoints (a diverged policy) make the car brake and stop where it is
         finite = jnp.all(jnp.isfinite(targets))
         targets = jnp.where(finite, targets, pose0[None, :2])
