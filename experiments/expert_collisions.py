@@ -39,6 +39,10 @@ def parse_args(argv=None):
     p.add_argument("--cars", type=int, default=16, help="start poses per town (the town's sampler, seed 0)")
     p.add_argument("--calls", type=int, default=300)
     p.add_argument("--lateral-noise", type=float, default=0.0, help="DART route noise std (m); 0 = lane centre")
+    p.add_argument("--lane-offset", type=float, default=0.0, metavar="M",
+                   help="the expert drives M metres left of the lane centre (ExpertConfig.lane_offset_m)")
+    p.add_argument("--arc-tangent-scale", type=float, default=0.9, metavar="S",
+                   help="the junction arcs' shape (ExpertConfig.arc_tangent_scale; the shipped data's: 1.5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--plan", default="route", choices=("route", "labels"),
                    help="route: the expert's waypoints; labels: its own next H call poses (the training labels)")
@@ -51,6 +55,8 @@ def parse_args(argv=None):
         raise SystemExit("--cars and --calls must be >= 1")
     if args.lateral_noise < 0:
         raise SystemExit("--lateral-noise must be >= 0")
+    if not abs(args.lane_offset) < 1.0 or not args.arc_tangent_scale > 0:
+        raise SystemExit("--lane-offset must be in (-1, 1) m and --arc-tangent-scale > 0")
     return args
 
 
@@ -116,7 +122,8 @@ def main(argv=None):
     cfg = get_preset(args.preset)
     for o in args.override:
         cfg = parse_override(cfg, o)
-    ecfg = expert.ExpertConfig(lateral_noise_m=args.lateral_noise)
+    ecfg = expert.ExpertConfig(lateral_noise_m=args.lateral_noise, lane_offset_m=args.lane_offset,
+                               arc_tangent_scale=args.arc_tangent_scale)
     rng = np.random.default_rng(args.seed)
     t0 = time.time()
     rows = []
@@ -139,8 +146,11 @@ def main(argv=None):
     hits = sum(r["onset_calls"] for r in rows)
     lines = [f"# How often the expert collides ({args.preset} preset{', ' + args.tag if args.tag else ''})", "",
              f"`python experiments/expert_collisions.py --cars {args.cars} --calls {args.calls} --lateral-noise "
-             f"{args.lateral_noise} --plan {args.plan}" + "".join(f" --override {o}" for o in args.override)
-             + "`: the data collector's expert (lane-centre route, next 8 waypoints every 5 m, the same env and PID)"
+             f"{args.lateral_noise} --lane-offset {args.lane_offset:g} --arc-tangent-scale {args.arc_tangent_scale:g} "
+             f"--plan {args.plan}" + "".join(f" --override {o}" for o in args.override)
+             + "`: the data collector's expert (its route "
+             + (f"{args.lane_offset:g} m left of the lane centre" if args.lane_offset else "on the lane centre")
+             + ", next 8 waypoints every 5 m, the same env and PID)"
              + ("; the plan handed to the env at every call is the expert's own next 8 call poses from the car's "
                 "state (the training labels: a perfect imitator's plan)" if args.plan == "labels" else "")
              + f" from {args.cars} start poses per town; a drive goes on after a collision. PF = 100 x calls with a "

@@ -12,9 +12,12 @@ against the town's curb (sidewalk) boxes with the car's footprint, two ways:
 The gap is the smallest signed distance (m) between the footprint and a curb along the first
 40 m; < 0 overlaps. A policy's plan that strays from the expert's by more than this gap clips a
 curb. `--arc-scales` evaluates other junction-arc shapes (`towns.route_polyline`'s
-`arc_tangent_scale`; 0.9 is the one the data were collected with).
+`arc_tangent_scale`; 0.9 is the one the data were collected with), `--lane-offsets` an expert
+that keeps that many metres left of the lane centre (`ExpertConfig.lane_offset_m`: the car and
+its route moved left together).
 
     python experiments/turn_clearance.py --arc-scales 0.9,1.2,1.5
+    python experiments/turn_clearance.py --arc-scales 1.5 --lane-offsets 0,0.2,0.4 --out experiments/results/turn_clearance_offsets.md
 """
 
 from __future__ import annotations
@@ -43,16 +46,35 @@ def parse_args(argv=None):
     p.add_argument("--states-per-town", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--arc-scales", default="0.9", help="comma-separated junction-arc tangent scales")
+    p.add_argument("--lane-offsets", default="0", help="comma-separated expert lane offsets (m, + = left)")
     p.add_argument("--out", default="experiments/results/turn_clearance.md")
     return p.parse_args(argv)
 
 
-def route_poses(state: J.ApproachState, e: int, arc_scale: float) -> np.ndarray:
-    """(n, 3) float32 poses every 0.5 m along the clean route through exit e, from the car's
-    projection, ROUTE_M long, each with the route's heading."""
-    pl = JE.exit_route(state, e, arc_scale)[: int(ROUTE_M / 0.5) + 1]
+def offset_route(state: J.ApproachState, e: int, arc_scale: float, offset: float) -> np.ndarray:
+    """(n, 2) the clean route through exit e every 0.5 m from the car's projection, moved
+    `offset` m to the left of travel (the expert's `lane_offset_m`)."""
+    from vanderer_jax.data import expert
+
+    pl = JE.exit_route(state, e, arc_scale)
+    return expert.shift_sideways(pl, np.full(len(pl), -float(offset))) if offset else pl
+
+
+def route_poses(route: np.ndarray) -> np.ndarray:
+    """(n, 3) float32 poses every 0.5 m along `route` (n, 2), ROUTE_M long, each with the route's
+    heading."""
+    pl = route[: int(ROUTE_M / 0.5) + 1]
     d = np.gradient(pl, axis=0)
     return np.concatenate([pl, np.arctan2(d[:, 1], d[:, 0])[:, None]], 1).astype(np.float32)
+
+
+def route_plan(pose: np.ndarray, route: np.ndarray, n_wp: int = 8, spacing: float = 5.0) -> np.ndarray:
+    """(n_wp, 2) robot-frame waypoints every `spacing` m along `route` (0.5 m apart) from the car
+    at `pose` (as `junction_exits.expert_route_plans` builds the clean routes' plans)."""
+    idx = np.minimum(np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(route) - 1)
+    d = route[idx] - pose[:2]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
 
 
 def side_gaps(gaps_fn, poses, car_half, boxes) -> dict:
@@ -65,7 +87,7 @@ def side_gaps(gaps_fn, poses, car_half, boxes) -> dict:
             "right": float(np.min(g, initial=np.inf, where=~left))}
 
 
-def measure(states, arc_scale, gaps_fn, car_half):
+def measure(states, arc_scale, gaps_fn, car_half, offset: float = 0.0):
     from collisions import plan_poses
 
     rows = []
@@ -73,11 +95,14 @@ def measure(states, arc_scale, gaps_fn, car_half):
         boxes = JE.curb_boxes(town)
         for st in sts:
             near = boxes[np.hypot(*(boxes[:, :2] - np.asarray(st.pose[:2])).T) < 60.0]
-            plans = JE.expert_route_plans(st, arc_tangent_scale=arc_scale)
-            for e, plan in enumerate(plans):
-                fp = plan_poses(np.asarray(st.pose, np.float64), np.asarray(plan, np.float64), len(plan))
-                pg, rg = side_gaps(gaps_fn, fp, car_half, near), side_gaps(gaps_fn, route_poses(st, e, arc_scale),
-                                                                            car_half, near)
+            yaw = float(st.pose[2])
+            # the car where the expert keeps it: `offset` m left of the lane centre
+            pose = np.asarray(st.pose, np.float64) + float(offset) * np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+            for e in range(len(st.exit_nodes)):
+                route = offset_route(st, e, arc_scale, offset)
+                plan = route_plan(pose, route)
+                fp = plan_poses(pose, plan, len(plan))
+                pg, rg = side_gaps(gaps_fn, fp, car_half, near), side_gaps(gaps_fn, route_poses(route), car_half, near)
                 rows.append({"town": town, "class": JE.exit_class(st, e),
                              "plan_gap": min(pg.values()), "route_gap": min(rg.values()),
                              **{f"{k}_gap_{side}": v[side] for k, v in (("plan", pg), ("route", rg))
@@ -120,8 +145,11 @@ def main(argv=None):
     from vanderer_jax.env import make_env
 
     scales = [float(s) for s in args.arc_scales.split(",") if s]
+    offsets = [float(s) for s in args.lane_offsets.split(",") if s]
     if args.states_per_town < 1 or not scales or min(scales) <= 0:
         raise SystemExit("--states-per-town must be >= 1 and --arc-scales positive numbers")
+    if not offsets or max(abs(o) for o in offsets) >= 1.0:
+        raise SystemExit("--lane-offsets must be numbers in (-1, 1) m")
     t0 = time.time()
     town_names = [t for t in args.towns.split(",") if t]
     env = make_env(tuple(town_names), get_preset("cpu").env)
@@ -133,10 +161,11 @@ def main(argv=None):
              "car footprint 4.2 x 1.8 m against the curb boxes over the first 40 m. Each cell: median gap (m) "
              "(10th percentile, share of routes with a gap < 0.5 m). 'plan': the 8 waypoints 5 m apart joined "
              "by straight segments (how junction_exits.py scores a plan); 'route': the dense route.", ""]
-    for scale in scales:
-        rows = measure(states, scale, gaps_fn, env._car_half)
-        out[str(scale)] = rows
-        lines += [f"Junction-arc tangent scale {scale:g}" + (" (the data's)" if scale == 0.9 else "") + ":", ""]
+    for scale, offset in [(s, o) for s in scales for o in offsets]:
+        rows = measure(states, scale, gaps_fn, env._car_half, offset)
+        out[str(scale) if offsets == [0.0] else f"{scale}_{offset}"] = rows
+        lines += [f"Junction-arc tangent scale {scale:g}" + (" (the data's)" if scale == 0.9 else "")
+                  + (f", the expert {offset:g} m left of the lane centre" if offset else "") + ":", ""]
         lines += class_table(rows, town_names, lambda sc, k: summary(sc, f"{k}_gap"))
         # which side the room is short on: in a left turn the inner side is the car's left (the
         # corner cut), the outer its right (the turn run wide); a right turn the other way round

@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--lateral-noise-fade", type=float, default=0.0, metavar="M",
                    help="with --lateral-noise: the shift fades to 0 over M metres before every junction / corner "
                         "disc and is 0 inside it (ExpertConfig.lateral_noise_fade_m)")
+    p.add_argument("--lane-offset", type=float, default=0.0, metavar="M",
+                   help="collecting: the expert drives M metres left of the lane centre (ExpertConfig.lane_offset_m); "
+                        "the recovery labels decay to the line the data in --data was collected on")
     p.add_argument("--arc-tangent-scale", type=float, default=0.9, metavar="S",
                    help="collecting: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; larger = "
                         "wider turns, more room to the corner curbs; experiments/turn_clearance.py)")
@@ -107,6 +110,8 @@ def main(argv=None) -> int:
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
     if not args.arc_tangent_scale > 0:
         p.error("--arc-tangent-scale must be > 0")
+    if not abs(args.lane_offset) < 1.0:
+        p.error("--lane-offset must be in (-1, 1) m")
     if args.no_finetune and args.net != "policy":
         p.error("--no-finetune is for --net policy")
     if args.junction_repeat < 1 or (args.junction_repeat > 1 and args.net != "policy"):
@@ -134,7 +139,8 @@ def main(argv=None) -> int:
     m = C.collect(args.data, towns, args.frames, preset.env, batch=args.batch, seed=args.seed,
                   progress=args.progress, log=log, ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
                                            lateral_noise_fade_m=args.lateral_noise_fade,
-                                           arc_tangent_scale=args.arc_tangent_scale))
+                                           arc_tangent_scale=args.arc_tangent_scale,
+                                           lane_offset_m=args.lane_offset))
     log(f"collect: {m['frames']} frames")
     if args.export_checkpoint:
         if args.net != "policy":
@@ -225,7 +231,8 @@ def _perturbed_windows(args, preset, train, init, man, vcfg, log) -> dict:
     frames, ctx, fut = recovery.perturbed_windows(
         train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
         args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
-        yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m)
+        yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m,
+        centre_offset_m=recovery.centre_offset_of(ds.read_manifest(args.data)))
     vae, _ = W.load_weights("vae", pretrained.param_templates(preset, "random").vae, weights_dir=args.weights)
     vae = tr.cast_floats(vae, "float32")
     env = make_env(tuple(train.town_names), preset.env)
@@ -331,12 +338,14 @@ def train_policy_and_towns(args, preset, train, val, lat_train, lat_val, vcfg, t
 
     futures, labels = {}, {}
     if args.recovery_length:
+        from vanderer_jax.data import dataset as ds
         from vanderer_jax.data import recovery
 
         h = preset.policy.horizon
         for split, d in (("train", train), ("val", val)):
-            futures[split], rel = recovery.recovery_futures(d.poses, d.drive, d.step, d.town, d.town_names, h,
-                                                            args.recovery_length)
+            futures[split], rel = recovery.recovery_futures(
+                d.poses, d.drive, d.step, d.town, d.town_names, h, args.recovery_length,
+                centre_offset_m=recovery.centre_offset_of(ds.read_manifest(args.data)))
             labels[f"relabelled_{split}"] = round(float(rel.mean()), 4)
         labels["recovery_length_m"] = args.recovery_length
         log(f"recovery labels (length {args.recovery_length:g} m): {labels}")

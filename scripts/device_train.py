@@ -84,6 +84,10 @@ def parse(argv=None):
     p.add_argument("--arc-tangent-scale", type=float, default=0.9, metavar="S",
                    help="collecting: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; larger = "
                         "wider turns, more room to the corner curbs; experiments/turn_clearance.py)")
+    p.add_argument("--lane-offset", type=float, default=0.0, metavar="M",
+                   help="collecting: the expert drives M metres left of the lane centre (ExpertConfig.lane_offset_m; "
+                        "more room to the right curb). The recovery labels decay to the line the data was "
+                        "collected on (its manifest), whatever this flag says when training on --data")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="policy: start from DIR/policy.msgpack (e.g. vanderer_jax/weights) at half the peak "
                         "learning rate instead of from a fresh init")
@@ -160,6 +164,8 @@ def parse(argv=None):
         p.error("--lateral-noise-fade must be >= 0 and needs --lateral-noise")
     if not args.arc_tangent_scale > 0:
         p.error("--arc-tangent-scale must be > 0")
+    if not abs(args.lane_offset) < 1.0:
+        p.error("--lane-offset must be in (-1, 1) m")
     if args.init_from and not os.path.exists(os.path.join(args.init_from, "policy.msgpack")):
         p.error(f"--init-from: no policy.msgpack in {args.init_from}")
     if args.finetune_towns is not None:
@@ -403,7 +409,8 @@ def main_train(args) -> int:
         args.work, f"data_s{args.seed}_b{args.batch}_c{args.calls}_px{preset.vae.image_size}"
                    f"{f'_n{args.lateral_noise:g}' if args.lateral_noise else ''}"
                    f"{f'_f{args.lateral_noise_fade:g}' if args.lateral_noise_fade else ''}"
-                   f"{f'_a{args.arc_tangent_scale:g}' if args.arc_tangent_scale != expert.ExpertConfig.arc_tangent_scale else ''}")
+                   f"{f'_a{args.arc_tangent_scale:g}' if args.arc_tangent_scale != expert.ExpertConfig.arc_tangent_scale else ''}"
+                   f"{f'_o{args.lane_offset:g}' if args.lane_offset else ''}")
     if "collect" in plan:
         t = time.time()
         b = run.budget("collect", remaining("collect"))
@@ -415,7 +422,8 @@ def main_train(args) -> int:
                         progress=args.progress, log=log,
                         ecfg=expert.ExpertConfig(lateral_noise_m=args.lateral_noise,
                                                  lateral_noise_fade_m=args.lateral_noise_fade,
-                                                 arc_tangent_scale=args.arc_tangent_scale))
+                                                 arc_tangent_scale=args.arc_tangent_scale,
+                                                 lane_offset_m=args.lane_offset))
         dt = time.time() - t
         run.manifest["stages"]["collect"] = {"s": round(dt, 2), "frames": m["frames"], "drives": m["drives"],
                                              "per_town": m.get("per_town"), "last_run": m.get("last_run"),
@@ -438,6 +446,11 @@ def main_train(args) -> int:
                  "train_drives": train.num_drives, "val_drives": val.num_drives,
                  "per_town": dm.get("per_town"), "image_size": dm["image_size"],
                  "split": f"last {args.val_fraction:.0%} of each town's drives held out"}
+    # the line the data's expert kept to (+ = right of the lane centre): the recovery labels decay to it
+    from vanderer_jax.data import recovery as _recovery
+
+    centre_offset = _recovery.centre_offset_of(dm)
+    data_info["expert_lane_offset_m"] = -centre_offset
     run.manifest["data"] = data_info
     run.write_manifest()
     log(f"data: {len(train)} train / {len(val)} val frames ({train.num_drives}/{val.num_drives} drives), "
@@ -459,7 +472,8 @@ def main_train(args) -> int:
             t, out, info = time.time(), {}, {"recovery_length_m": args.recovery_length, "horizon": horizon}
             for split, d in (("train", train), ("val", val)):
                 out[f"futures_{split}"], rel = recovery.recovery_futures(
-                    d.poses, d.drive, d.step, d.town, d.town_names, horizon, args.recovery_length)
+                    d.poses, d.drive, d.step, d.town, d.town_names, horizon, args.recovery_length,
+                    centre_offset_m=centre_offset)
                 info[f"relabelled_{split}"] = round(float(rel.mean()), 4)
             info["s"] = round(time.time() - t, 2)
             futures_by_horizon[horizon] = out
@@ -486,7 +500,7 @@ def main_train(args) -> int:
             parts.append(recovery.perturbed_windows(
                 train.poses, train.drive, train.step, train.town, train.town_names, idx, args.augment, h,
                 args.recovery_length, np.random.default_rng([args.seed, 313]), context_frames=c,
-                yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m))
+                yaw_max_deg=args.augment_yaw_deg, offset_max_m=args.augment_offset_m, centre_offset_m=centre_offset))
             info.update(windows=int(len(parts[-1][0])), yaw_max_deg=args.augment_yaw_deg,
                         offset_max_m=args.augment_offset_m)
         if args.augment_junction:

@@ -462,6 +462,67 @@ def test_collect_is_resumable_and_deterministic(tmp_path):
         _collect(part, 400, ecfg=expert.ExpertConfig(arc_tangent_scale=1.5))
 
 
+def test_lane_offset_moves_the_expert_left_of_the_lane_centre_everywhere():
+    """`ExpertConfig.lane_offset_m` moves the expert's route that far left of its lane's centre
+    line on the open road (the lane matcher reads -offset, + = right), ramped in from the car's
+    start, and keeps the same distance to the clean route through the junction arcs too; with
+    route noise the offset adds to it."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town03")
+    g = planner.RoadGraph.from_town(town)
+    pose = town.start_poses(5, 1)[0]
+    clean = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), expert.ExpertConfig())
+    left = expert.plan_route(town, g, pose, 800.0, np.random.default_rng(4), expert.ExpertConfig(lane_offset_m=0.4))
+    lp, lt, _ = recovery.lane_points(town)
+
+    def lane_offset(poly):
+        t = np.gradient(poly.astype(np.float64), axis=0)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        ok = ~recovery.near_node(poly, town)
+        return recovery.match(poly.astype(np.float64), t, lp, lt)[2], ok
+
+    o_clean, ok_clean = lane_offset(clean)
+    o_left, ok_left = lane_offset(left)
+    assert np.abs(np.median(o_clean[ok_clean])) < 0.02
+    after_ramp = ok_left & (np.arange(len(left)) * 0.5 > expert.LANE_OFFSET_RAMP_M + 1.0)
+    assert after_ramp.sum() > 200
+    np.testing.assert_allclose(np.median(o_left[after_ramp]), -0.4, atol=0.03)
+    assert np.percentile(np.abs(o_left[after_ramp] + 0.4), 90) < 0.1
+    # the junction arcs move with it: every point stays ~0.4 m from the clean route
+    dense = planner.resample_polyline(clean, 0.05)
+    gap = np.min(np.linalg.norm(left[40:, None] - dense[None], axis=-1), axis=1)
+    assert np.percentile(gap, 5) > 0.3 and np.percentile(gap, 95) < 0.45
+    assert np.linalg.norm(left[0] - clean[0]) < 0.05  # it starts where the car is
+    with pytest.raises(ValueError, match="lane_offset_m"):
+        expert.ExpertConfig(lane_offset_m=1.2)
+
+
+def test_recovery_labels_decay_to_the_line_the_expert_keeps_to():
+    """With `centre_offset_m` c the open-road labels go c + (o_0 - c) exp(-s_k / L): a car on the
+    lane centre is led 0.4 m left when the expert kept 0.4 m left (c = -0.4)."""
+    from vanderer_jax.data import recovery
+
+    town = towns.get_town("town01")
+    lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+    pts = towns._resample(np.asarray(lane, np.float64), 5.0)
+    tan = towns._tangents(pts)
+    n = len(pts)
+    poses = np.concatenate([pts, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
+    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    fut0, rel = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0)
+    fut, rel2 = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0, centre_offset_m=-0.4)
+    np.testing.assert_array_equal(rel, rel2)
+    ok, _, _ = recovery.open_road_offsets(poses.astype(np.float64), town)
+    whole = [i for i in range(n - 8) if ok[i:i + 9].all()]
+    assert len(whole) >= 5
+    lp, lt, _ = recovery.lane_points(town)
+    head = np.stack([np.cos(fut[whole, 8, 2]), np.sin(fut[whole, 8, 2])], 1).astype(np.float64)
+    got = recovery.match(fut[whole, 8, :2].astype(np.float64), head, lp, lt)[2]
+    np.testing.assert_allclose(got, -0.4 * (1.0 - np.exp(-40.0 / 5.0)), atol=0.03)
+    np.testing.assert_allclose(fut0[whole, 8, :2], poses[[i + 8 for i in whole], :2], atol=0.02)  # c = 0: on the centre
+
+
 def test_recovery_labels_bring_the_offset_back_and_keep_the_progress():
     """Poses along a long lane of town01 with a sinusoidal sideways offset: every window that
     starts on the open road gets future waypoints whose offset is o_0 exp(-s_k / L) (measured by

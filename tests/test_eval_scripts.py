@@ -311,6 +311,18 @@ def test_turn_clearance_splits_the_gap_by_side():
     assert abs(g["right"] - 1.0) < 1e-3 and abs(g["left"] - 3.0) < 1e-3
     rows = [{"class": "right", "plan_gap_left": 3.0, "plan_gap_right": 1.0}]
     assert TC.side_cell(rows, "plan") == "1.00 / 3.00"
+    # the clean routes' plans are junction_exits' own; a lane offset moves the route left by it
+    import _junctions as J
+    import junction_exits as JE
+
+    st = J.approach_states("town01", 1, 0)[0]
+    route = TC.offset_route(st, 0, 1.5, 0.0)
+    np.testing.assert_allclose(TC.route_plan(np.asarray(st.pose, np.float64), route),
+                               JE.expert_route_plans(st, arc_tangent_scale=1.5)[0], atol=1e-6)
+    left = TC.offset_route(st, 0, 1.5, 0.4)
+    yaw = float(st.pose[2])
+    np.testing.assert_allclose(left[:20] - route[:20], np.tile(0.4 * np.array([-np.sin(yaw), np.cos(yaw)]), (20, 1)),
+                               atol=0.02)  # the first metres run along the approach lane
 
 
 def test_curb_recovery_geometry():

@@ -355,6 +355,7 @@ def test_device_script_tiny_outputs_load(tmp_path):
                 ["--towns", "town01", "--finetune-towns", "town02"],
                 ["--init-from", wdir, "--finetune-only", "--no-finetune"],
                 ["--lateral-noise-fade", "10"], ["--lateral-noise", "0.3", "--lateral-noise-fade", "-1"],
+                ["--lane-offset", "1.5"],
                 ["--init-from", str(tmp_path / "none")], ["--junction-repeat", "0"],
                 ["--augment-junction", "4"], ["--recovery-length", "5", "--augment-junction", "4",
                                               "--augment-junction-yaw-deg", "90"]):

@@ -67,6 +67,14 @@ class ExpertConfig:
     # and 0.56 m in a left one, against 0.83 m on a straight; 1.5 leaves 0.82 m / 0.72 m
     # (experiments/turn_clearance.py) and keeps every way through every junction clear.
     arc_tangent_scale: float = 0.9  # towns.ARC_TANGENT_SCALE (env.towns is imported lazily here)
+    # Where in its lane the expert drives: this many metres left of the lane centre (+ = left of
+    # travel, towards the road's centre line in right-hand traffic), everywhere, junction arcs
+    # included, ramped in over the route's first LANE_OFFSET_RAMP_M. The lane centre leaves the
+    # car 0.84 m to the right curb and 3.5-4.3 m to the left side (the other lane; no traffic),
+    # and 88 % of the shipped policy's collision onsets in towns 01 and 03 are boxes on its right
+    # (experiments/collisions.py, `side`). 0 = the lane centre. Recovery labels
+    # (`data.recovery`, `centre_offset_m`) must decay to the same line.
+    lane_offset_m: float = 0.0
 
     def __post_init__(self):
         for n in ("horizon", "waypoint_spacing", "resolution", "min_route", "max_route",
@@ -85,6 +93,9 @@ class ExpertConfig:
                              f"{self.lateral_noise_length_m}")
         if not self.lateral_noise_fade_m >= 0:
             raise ValueError(f"ExpertConfig.lateral_noise_fade_m must be >= 0, got {self.lateral_noise_fade_m!r}")
+        if not abs(self.lane_offset_m) < 1.0:
+            raise ValueError(f"ExpertConfig.lane_offset_m must be in (-1, 1) m (the car stays in its lane), "
+                             f"got {self.lane_offset_m!r}")
 
     @property
     def index_step(self) -> int:
@@ -139,12 +150,23 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
     if poly.shape[0] < 2:
         raise ValueError("plan_route: degenerate route")
     poly = planner.resample_polyline(poly, cfg.resolution)
-    if cfg.lateral_noise_m > 0:
-        offset = lateral_noise(len(poly), cfg, rng)
-        if cfg.lateral_noise_fade_m > 0 and hasattr(town, "nodes"):
-            offset = offset * node_fade(poly, town.nodes, town.node_radius, cfg.lateral_noise_fade_m)
+    if cfg.lateral_noise_m > 0 or cfg.lane_offset_m != 0:
+        offset = np.zeros(len(poly))
+        if cfg.lateral_noise_m > 0:
+            offset = lateral_noise(len(poly), cfg, rng)
+            if cfg.lateral_noise_fade_m > 0 and hasattr(town, "nodes"):
+                offset = offset * node_fade(poly, town.nodes, town.node_radius, cfg.lateral_noise_fade_m)
+        offset = offset - cfg.lane_offset_m * lane_offset_ramp(len(poly), cfg.resolution)  # + = right
         poly = planner.resample_polyline(shift_sideways(poly, offset), cfg.resolution)
     return poly.astype(np.float32)
+
+
+LANE_OFFSET_RAMP_M = 10.0  # the car starts on the lane centre; the lane offset comes in over this
+
+
+def lane_offset_ramp(n: int, resolution: float) -> np.ndarray:
+    """(n,) in [0, 1] per route point `resolution` m apart: 0 at the start, 1 from LANE_OFFSET_RAMP_M on."""
+    return np.clip(np.arange(n) * float(resolution) / LANE_OFFSET_RAMP_M, 0.0, 1.0)
 
 
 NODE_FADE_MARGIN_M = 2.0  # data.recovery.DISC_MARGIN_M: the disc inside which no lane is matched

@@ -187,10 +187,19 @@ def repeat_manifest(info: dict) -> dict:
     return out
 
 
-def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None):
+def centre_offset_of(manifest: dict) -> float:
+    """The line a collection's expert kept to, as `recovery_futures`' `centre_offset_m` (+ = right
+    of the lane centre): -`ExpertConfig.lane_offset_m` from the data manifest's collect settings
+    (0 for data collected on the lane centre, or before the field existed)."""
+    return -float(manifest.get("collect", {}).get("expert", {}).get("lane_offset_m", 0.0))
+
+
+def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_m: float, rows=None,
+                     centre_offset_m: float = 0.0):
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
-    with the future waypoints' lateral offsets replaced by o_0 exp(-s_k / length_m) (see the module
-    docstring), and (N,) bool: the window was relabelled. Frames without `horizon` later frames of
+    with the future waypoints' lateral offsets replaced by c + (o_0 - c) exp(-s_k / length_m) (see
+    the module docstring; c = `centre_offset_m`, the line the expert keeps to, + = right of the
+    lane centre: `-ExpertConfig.lane_offset_m`), and (N,) bool: the window was relabelled. Frames without `horizon` later frames of
     the same drive get their window clamped to the drive's end (no window index points at them).
     `rows` (R,): only the windows of these frames, (R, horizon + 1, 3) and (R,); the lanes are
     matched only at the poses those windows cover (the same values as the full call's rows)."""
@@ -220,7 +229,8 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
     dist = s[j] - s[rows, None]  # distance driven from the current pose to each waypoint
     lead = np.cumprod(same & ok[j], axis=1).astype(bool)  # waypoints before the first off-road one
     relabel = lead[:, 0]
-    shift = np.where(lead, offset[rows, None] * np.exp(-dist / float(length_m)) - offset[j], 0.0)
+    c = float(centre_offset_m)
+    shift = np.where(lead, c + (offset[rows, None] - c) * np.exp(-dist / float(length_m)) - offset[j], 0.0)
     vec = shift[..., None] * normal[j]  # (R, H+1, 2) the sideways moves
     last = np.maximum(lead.sum(1) - 1, 0)  # the last relabelled waypoint
     carried = vec[np.arange(len(rows)), last]  # moves the rest of the window along with it
@@ -233,10 +243,10 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
 
 def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horizon: int, length_m: float,
                       rng: np.random.Generator, context_frames: int = 4, yaw_max_deg: float = 30.0,
-                      offset_max_m: float = 1.0):
+                      offset_max_m: float = 1.0, centre_offset_m: float = 0.0):
     """Windows of states the expert never drives: the car turned up to `yaw_max_deg` off its
     lane and shifted up to `offset_max_m` sideways (up to touching the right curb), labelled with
-    the way back (`recovery_futures` from the perturbed pose). The car the policy drives into the
+    the way back (`recovery_futures` from the perturbed pose, towards `centre_offset_m`). The car the policy drives into the
     curb ends up there, its body turned into it, and a policy that saw only the expert's aligned
     views keeps planning along its body, into the curb (experiments/curb_recovery.py).
 
@@ -252,7 +262,8 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
 
     poses = np.asarray(poses, np.float64)
     index = np.asarray(index)
-    _, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m, rows=index)
+    _, relabel = recovery_futures(poses, drive, step, town, town_names, horizon, length_m, rows=index,
+                                  centre_offset_m=centre_offset_m)
     offs = np.arange(-(context_frames - 1), 1)
     ok = np.zeros(len(poses), bool)
     normal = np.zeros((len(poses), 2))
@@ -284,7 +295,8 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
     # the labels from the perturbed pose: the driven future's progress, the way back from there
     pert = poses.copy()
     pert[frames] = ctx[:, -1]
-    fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m, rows=frames)
+    fut, _ = recovery_futures(pert, drive, step, town, town_names, horizon, length_m, rows=frames,
+                              centre_offset_m=centre_offset_m)
     return frames, ctx.astype(np.float32), fut
 
 
