@@ -23,6 +23,11 @@ classified by
 PF counts each contact once, however long it lasts, so the report puts the contact share (the
 share of all simulation steps that ended in collision, the env's `contact_percent`) beside it.
 
+`--plan-shift M` (a probe, not a method): every plan the strategy hands the env is moved M metres
+to the car's left first, what a policy that keeps M metres further left would plan (the car
+settles M metres left of where the policy would drive it). The report and the plan-fault test
+see the moved plans.
+
     python experiments/collisions.py --method random --seeds 0,1,2 --calls 300
 """
 
@@ -63,9 +68,14 @@ def parse_args(argv=None):
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     p.add_argument("--override", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config override, e.g. env.exec_waypoints=3 (repeatable)")
+    p.add_argument("--plan-shift", type=float, default=0.0, metavar="M",
+                   help="probe: move every plan M metres to the car's left before the env tracks it")
     p.add_argument("--tag", default="")
     p.add_argument("--out", default=os.path.join(HERE, "results", "collisions"))
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if not abs(args.plan_shift) < 2.0:
+        p.error("--plan-shift must be in (-2, 2) m")
+    return args
 
 
 def box_gaps_fn():
@@ -102,19 +112,23 @@ def plan_poses(start_pose, plan_robot, n_exec: int, env_cfg=None) -> np.ndarray:
 
 
 def drive_fn(cfg, env, num_calls: int):
-    """jit(vmap) over seeds: per call the start pose and the executed plan, and per simulation
-    step the pose, the collision onset flag and the in-collision flag."""
+    """jit(vmap) over seeds of f(params, reset_keys, keys, plan_shift_m=0.0): per call the start
+    pose and the executed plan, and per simulation step the pose, the collision onset flag and
+    the in-collision flag. `plan_shift_m` (traced, one compile for any value): every plan moved
+    that far to the car's left (robot frame +y) before the env tracks it."""
     import jax
+    import jax.numpy as jnp
 
     from vanderer_jax import guidance
 
-    def one(params, reset_key, key):
+    def one(params, reset_key, key, plan_shift_m):
         state = env.reset(reset_key)
         memory = guidance.init_memory(params, cfg)
 
         def call(carry, k):
             state, memory = carry
             wp, memory, _ = guidance.guided_step(params, cfg, state.obs["rgb"], memory, k)
+            wp = wp.at[..., 1].add(plan_shift_m)
             new = env.step(state, wp)
             return (new, memory), (state.info["pose"], wp, new.info["substep_pose"], new.info["substep_onset"],
                                    new.info["substep_contact"])
@@ -122,7 +136,8 @@ def drive_fn(cfg, env, num_calls: int):
         (state, _), rec = jax.lax.scan(call, (state, memory), jax.random.split(key, num_calls))
         return state.metrics, rec
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    run = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, None)))
+    return lambda params, reset_keys, keys, plan_shift_m=0.0: run(params, reset_keys, keys, jnp.float32(plan_shift_m))
 
 
 def slip_deg(poses: np.ndarray) -> np.ndarray:
@@ -210,7 +225,9 @@ def markdown(rows, per_run, args, info) -> str:
     lines = [f"# Collision onsets: `{args.method}`, {args.preset} preset{', ' + args.tag if args.tag else ''}", "",
              f"{len(per_run)} runs (towns {args.towns}; seeds {args.seeds}) x {args.calls} policy calls = {calls} "
              f"calls; {len(rows)} collision onsets; PF {pf:.2f} % (mean over runs). Overrides: "
-             f"{', '.join(args.override) or 'none'}. Wall time {info['seconds']:.0f} s"
+             f"{', '.join(args.override) or 'none'}"
+             + (f"; every plan moved {args.plan_shift:g} m to the car's left (`--plan-shift`)" if args.plan_shift else "")
+             + f". Wall time {info['seconds']:.0f} s"
              + (f" (jax {info['jax']}, mujoco {info['mujoco']})." if "jax" in info else "."), ""]
 
     def table(title, key):
@@ -303,7 +320,8 @@ def main(argv=None):
         params, cfg, _ = pretrained.load_params(cfg, args.method, town=town_name, weights_dir=args.weights)
         env = make_env(town_name, cfg.env)
         rk, pk = zip(*(seed_keys(s) for s in seeds))
-        metrics, rec = jax.device_get(drive_fn(cfg, env, args.calls)(params, jnp.stack(rk), jnp.stack(pk)))
+        drive = drive_fn(cfg, env, args.calls)
+        metrics, rec = jax.device_get(drive(params, jnp.stack(rk), jnp.stack(pk), args.plan_shift))
         town = towns.get_town(town_name)
         for i, seed in enumerate(seeds):
             r = classify(town, rec[0][i], rec[1][i], rec[2][i], rec[3][i], gaps_fn, env._car_half,

@@ -283,6 +283,31 @@ def test_contact_spans_and_slip():
     np.testing.assert_allclose(C.slip_deg(poses), [0.0, 30.0, 0.0], atol=1e-9)
 
 
+def test_plan_shift_moves_every_executed_plan_to_the_cars_left():
+    """`collisions.drive_fn(..., plan_shift_m)`: the first call's plan (same state, same key) is
+    the unshifted one moved +0.4 m in the robot frame's y (the car's left), and the env tracks it
+    (another path); one compile serves every shift."""
+    import collisions as C
+    import jax
+
+    from vanderer_jax import pretrained
+    from vanderer_jax.config import get_preset
+    from vanderer_jax.env import make_env
+    from vanderer_jax.sweep import seed_keys
+
+    cfg = get_preset("tiny").replace(guidance={"strategy": "random"}, env={"town": "town01"})
+    params = pretrained.random_params(cfg, jax.random.key(0), "random")
+    env = make_env("town01", cfg.env)
+    rk, pk = seed_keys(0)
+    drive = C.drive_fn(cfg, env, 1)
+    recs = [jax.device_get(drive(params, rk[None], pk[None], shift)[1]) for shift in (0.0, 0.4)]
+    (pose0, wp0, sub0, _, _), (pose1, wp1, sub1, _, _) = recs
+    np.testing.assert_allclose(pose1[0, 0], pose0[0, 0])
+    np.testing.assert_allclose(wp1[0, 0, :, 0], wp0[0, 0, :, 0], atol=1e-6)
+    np.testing.assert_allclose(wp1[0, 0, :, 1] - wp0[0, 0, :, 1], 0.4, atol=1e-5)
+    assert not np.allclose(sub1, sub0)  # the env drove the moved plan
+
+
 def test_hit_side():
     import collisions as C
 

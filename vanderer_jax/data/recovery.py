@@ -199,8 +199,9 @@ def recovery_futures(poses, drive, step, town, town_names, horizon: int, length_
     """(N, horizon + 1, 3) float32: for every frame the poses of its label window (itself first),
     with the future waypoints' lateral offsets replaced by c + (o_0 - c) exp(-s_k / length_m) (see
     the module docstring; c = `centre_offset_m`, the line the expert keeps to, + = right of the
-    lane centre: `-ExpertConfig.lane_offset_m`), and (N,) bool: the window was relabelled. Frames without `horizon` later frames of
-    the same drive get their window clamped to the drive's end (no window index points at them).
+    lane centre: `-ExpertConfig.lane_offset_m`), and (N,) bool: the window was relabelled.
+    Frames without `horizon` later frames of the same drive get their window clamped to the
+    drive's end (no window index points at them).
     `rows` (R,): only the windows of these frames, (R, horizon + 1, 3) and (R,); the lanes are
     matched only at the poses those windows cover (the same values as the full call's rows)."""
     from vanderer_jax.env import towns as towns_mod
@@ -246,8 +247,9 @@ def perturbed_windows(poses, drive, step, town, town_names, index, n: int, horiz
                       offset_max_m: float = 1.0, centre_offset_m: float = 0.0):
     """Windows of states the expert never drives: the car turned up to `yaw_max_deg` off its
     lane and shifted up to `offset_max_m` sideways (up to touching the right curb), labelled with
-    the way back (`recovery_futures` from the perturbed pose, towards `centre_offset_m`). The car the policy drives into the
-    curb ends up there, its body turned into it, and a policy that saw only the expert's aligned
+    the way back (`recovery_futures` from the perturbed pose, towards `centre_offset_m`). The car
+    the policy drives into the curb ends up there, its body turned into it, and a policy that saw
+    only the expert's aligned
     views keeps planning along its body, into the curb (experiments/curb_recovery.py).
 
     From `n` distinct open-road windows of `index` (frames whose windows `recovery_futures`
