@@ -498,18 +498,25 @@ def test_lane_offset_moves_the_expert_left_of_the_lane_centre_everywhere():
         expert.ExpertConfig(lane_offset_m=1.2)
 
 
-def test_recovery_labels_decay_to_the_line_the_expert_keeps_to():
-    """With `centre_offset_m` c the open-road labels go c + (o_0 - c) exp(-s_k / L): a car on the
-    lane centre is led 0.4 m left when the expert kept 0.4 m left (c = -0.4)."""
-    from vanderer_jax.data import recovery
-
+def _town01_lane_drive():
+    """One drive along town01's longest lane on its centre line, a pose every 5 m: (town,
+    lane tangents, poses (n, 3), drive, step, town index)."""
     town = towns.get_town("town01")
     lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
     pts = towns._resample(np.asarray(lane, np.float64), 5.0)
     tan = towns._tangents(pts)
     n = len(pts)
     poses = np.concatenate([pts, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
-    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    return town, tan, poses, np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+
+
+def test_recovery_labels_decay_to_the_line_the_expert_keeps_to():
+    """With `centre_offset_m` c the open-road labels go c + (o_0 - c) exp(-s_k / L): a car on the
+    lane centre is led 0.4 m left when the expert kept 0.4 m left (c = -0.4)."""
+    from vanderer_jax.data import recovery
+
+    town, tan, poses, drive, step, tid = _town01_lane_drive()
+    n = len(poses)
     fut0, rel = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0)
     fut, rel2 = recovery.recovery_futures(poses, drive, step, tid, ("town01",), 8, 5.0, centre_offset_m=-0.4)
     np.testing.assert_array_equal(rel, rel2)
@@ -644,13 +651,8 @@ def test_perturbed_windows_turn_and_shift_the_car_and_label_the_way_back():
     the offset back as o exp(-s / L)."""
     from vanderer_jax.data import recovery
 
-    town = towns.get_town("town01")
-    lane = max(town.lane_polylines, key=lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-    pts = towns._resample(np.asarray(lane, np.float64), 5.0)
-    tan = towns._tangents(pts)
-    n = len(pts)
-    poses = np.concatenate([pts, np.arctan2(tan[:, 1], tan[:, 0])[:, None]], 1).astype(np.float32)
-    drive, step, tid = np.zeros(n, np.int64), np.arange(n, dtype=np.int32), np.zeros(n, np.int32)
+    town, tan, poses, drive, step, tid = _town01_lane_drive()
+    n = len(poses)
     index = ds.window_index(drive, step, 4, 8)
     frames, ctx, fut = recovery.perturbed_windows(poses, drive, step, tid, ("town01",), index, 12, 8, 5.0,
                                                   np.random.default_rng(0), yaw_max_deg=30.0, offset_max_m=1.0)
