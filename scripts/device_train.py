@@ -447,9 +447,9 @@ def main_train(args) -> int:
                  "per_town": dm.get("per_town"), "image_size": dm["image_size"],
                  "split": f"last {args.val_fraction:.0%} of each town's drives held out"}
     # the line the data's expert kept to (+ = right of the lane centre): the recovery labels decay to it
-    from vanderer_jax.data import recovery as _recovery
+    from vanderer_jax.data.recovery import centre_offset_of
 
-    centre_offset = _recovery.centre_offset_of(dm)
+    centre_offset = centre_offset_of(dm)
     data_info["expert_lane_offset_m"] = -centre_offset
     run.manifest["data"] = data_info
     run.write_manifest()
