@@ -167,7 +167,6 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
     from vanderer_jax.env import towns
 
     town = towns.get_town(state.town)
-    c, s_ = math.cos(float(state.pose[2])), math.sin(float(state.pose[2]))
     out = []
     for e in range(len(state.exit_nodes)):
         pl = exit_route(state, e, arc_tangent_scale)
@@ -179,10 +178,17 @@ def expert_route_plans(state: J.ApproachState, n_wp: int = 8, spacing: float = 5
                 if ecfg.lateral_noise_fade_m > 0:
                     off = off * expert.node_fade(pl, town.nodes, town.node_radius, ecfg.lateral_noise_fade_m)
                 q = planner.resample_polyline(expert.shift_sideways(pl, off), 0.5)
-            idx = np.minimum(np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(q) - 1)
-            d = q[idx] - state.pose[:2]
-            out.append(np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], 1))
+            out.append(route_plan(np.asarray(state.pose, np.float64), q, n_wp, spacing))
     return np.asarray(out)
+
+
+def route_plan(pose: np.ndarray, route: np.ndarray, n_wp: int = 8, spacing: float = 5.0) -> np.ndarray:
+    """(n_wp, 2) robot-frame waypoints every `spacing` m along `route` (points 0.5 m apart) from
+    the car at `pose` (3,): the plan a route makes, clamped at the route's end."""
+    idx = np.minimum(np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(route) - 1)
+    d = route[idx] - pose[:2]
+    c, s = math.cos(float(pose[2])), math.sin(float(pose[2]))
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
 
 
 ROUTE_TOL_M = 3.5  # a plan end farther than this from every exit's route follows none of them

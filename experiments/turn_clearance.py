@@ -68,15 +68,6 @@ def route_poses(route: np.ndarray) -> np.ndarray:
     return np.concatenate([pl, np.arctan2(d[:, 1], d[:, 0])[:, None]], 1).astype(np.float32)
 
 
-def route_plan(pose: np.ndarray, route: np.ndarray, n_wp: int = 8, spacing: float = 5.0) -> np.ndarray:
-    """(n_wp, 2) robot-frame waypoints every `spacing` m along `route` (0.5 m apart) from the car
-    at `pose` (as `junction_exits.expert_route_plans` builds the clean routes' plans)."""
-    idx = np.minimum(np.arange(1, n_wp + 1) * int(round(spacing / 0.5)), len(route) - 1)
-    d = route[idx] - pose[:2]
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], 1)
-
-
 def side_gaps(gaps_fn, poses, car_half, boxes) -> dict:
     """The smallest gap to a box on the car's left and on its right (m; inf where none is)."""
     from collisions import left_of
@@ -100,7 +91,7 @@ def measure(states, arc_scale, gaps_fn, car_half, offset: float = 0.0):
             pose = np.asarray(st.pose, np.float64) + float(offset) * np.array([-np.sin(yaw), np.cos(yaw), 0.0])
             for e in range(len(st.exit_nodes)):
                 route = offset_route(st, e, arc_scale, offset)
-                plan = route_plan(pose, route)
+                plan = JE.route_plan(pose, route)
                 fp = plan_poses(pose, plan, len(plan))
                 pg, rg = side_gaps(gaps_fn, fp, car_half, near), side_gaps(gaps_fn, route_poses(route), car_half, near)
                 rows.append({"town": town, "class": JE.exit_class(st, e),

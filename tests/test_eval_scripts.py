@@ -342,7 +342,7 @@ def test_turn_clearance_splits_the_gap_by_side():
 
     st = J.approach_states("town01", 1, 0)[0]
     route = TC.offset_route(st, 0, 1.5, 0.0)
-    np.testing.assert_allclose(TC.route_plan(np.asarray(st.pose, np.float64), route),
+    np.testing.assert_allclose(JE.route_plan(np.asarray(st.pose, np.float64), route),
                                JE.expert_route_plans(st, arc_tangent_scale=1.5)[0], atol=1e-6)
     left = TC.offset_route(st, 0, 1.5, 0.4)
     yaw = float(st.pose[2])

@@ -150,13 +150,13 @@ def plan_route(town, graph: planner.RoadGraph, pose, length_m: float, rng: np.ra
     if poly.shape[0] < 2:
         raise ValueError("plan_route: degenerate route")
     poly = planner.resample_polyline(poly, cfg.resolution)
-    if cfg.lateral_noise_m > 0 or cfg.lane_offset_m != 0:
-        offset = np.zeros(len(poly))
-        if cfg.lateral_noise_m > 0:
-            offset = lateral_noise(len(poly), cfg, rng)
-            if cfg.lateral_noise_fade_m > 0 and hasattr(town, "nodes"):
-                offset = offset * node_fade(poly, town.nodes, town.node_radius, cfg.lateral_noise_fade_m)
-        offset = offset - cfg.lane_offset_m * lane_offset_ramp(len(poly), cfg.resolution)  # + = right
+    offset = np.zeros(len(poly))  # + = right of the route
+    if cfg.lateral_noise_m > 0:
+        offset = lateral_noise(len(poly), cfg, rng)
+        if cfg.lateral_noise_fade_m > 0 and hasattr(town, "nodes"):
+            offset = offset * node_fade(poly, town.nodes, town.node_radius, cfg.lateral_noise_fade_m)
+    offset = offset - cfg.lane_offset_m * lane_offset_ramp(len(poly), cfg.resolution)
+    if np.any(offset):
         poly = planner.resample_polyline(shift_sideways(poly, offset), cfg.resolution)
     return poly.astype(np.float32)
 
