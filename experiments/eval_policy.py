@@ -51,10 +51,12 @@ STRATEGY = {"ours": "random", "nomad": "nomad"}  # the policy driving alone: one
 
 # ============================================================================ held-out drives
 def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, seed: int = HELDOUT_SEED,
-                    progress: bool = True, arc_tangent_scale: float | None = None):
+                    progress: bool = True, arc_tangent_scale: float | None = None, lane_offset_m: float = 0.0):
     """Expert drives (`data.expert.drive_batch`, all towns in one batch) from held-out start poses,
     cut to their collision-free prefixes -> `data.dataset.ExpertData`. `arc_tangent_scale`: the
-    expert's junction-arc shape (default: ExpertConfig's, the towns' own)."""
+    expert's junction-arc shape (default: ExpertConfig's, the towns' own); `lane_offset_m`: the
+    expert's line left of the lane centre (ExpertConfig.lane_offset_m), for a policy trained on
+    data collected so."""
     from vanderer_jax.data import dataset as ds
     from vanderer_jax.data import expert
     from vanderer_jax.data.collect import make_env
@@ -62,7 +64,8 @@ def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, s
     from vanderer_jax.env.towns import get_town
 
     arcs = {} if arc_tangent_scale is None else {"arc_tangent_scale": float(arc_tangent_scale)}
-    ecfg = expert.ExpertConfig(horizon=cfg.policy.horizon, waypoint_spacing=cfg.policy.waypoint_spacing, **arcs)
+    ecfg = expert.ExpertConfig(horizon=cfg.policy.horizon, waypoint_spacing=cfg.policy.waypoint_spacing,
+                               lane_offset_m=float(lane_offset_m), **arcs)
     town_objs = [get_town(t) for t in towns_list]
     env = make_env(list(towns_list), cfg.env, horizon=ecfg.horizon)
     poses, tidx = [], []
@@ -96,7 +99,7 @@ def collect_heldout(cfg: Preset, towns_list, drives_per_town: int, calls: int, s
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     return ds.ExpertData(frames=cat["frames"], poses=cat["poses"].astype(np.float32), drive=cat["drive"],
                          step=cat["step"].astype(np.int32), town=cat["town"], town_names=tuple(towns_list),
-                         content_hash=f"heldout-seed{seed}")
+                         content_hash=f"heldout-seed{seed}" + (f"-lane{lane_offset_m:g}" if lane_offset_m else ""))
 
 
 def save_data(data_dir: str, data, cfg: Preset) -> dict:
@@ -122,20 +125,24 @@ def json_safe(d):
 
 def heldout_data(cfg: Preset, towns_list, data_dir: str | None = None, split: str = "val",
                  drives_per_town: int = 4, calls: int = 80, seed: int = HELDOUT_SEED, progress: bool = True,
-                 max_drives: int | None = None, save_to: str | None = None, arc_tangent_scale: float | None = None):
+                 max_drives: int | None = None, save_to: str | None = None, arc_tangent_scale: float | None = None,
+                 lane_offset_m: float = 0.0):
     """(ExpertData of the held-out drives, description). With `data_dir`: its `split` of the towns
     it has among `towns_list` (the last `max_drives` drives of each town when given); else freshly
-    collected expert drives (with `arc_tangent_scale`: the expert's junction arcs, see
-    `collect_heldout`)."""
+    collected expert drives (with `arc_tangent_scale` / `lane_offset_m`: the expert's junction arcs
+    and line, see `collect_heldout`)."""
     from vanderer_jax.data import dataset as ds
 
-    if data_dir is not None and arc_tangent_scale is not None:
-        raise ValueError("arc_tangent_scale is for collected held-out drives, not with a data folder")
+    if data_dir is not None and (arc_tangent_scale is not None or lane_offset_m):
+        raise ValueError("arc_tangent_scale and lane_offset_m are for collected held-out drives, not with a data folder")
     if data_dir is None:
-        data = collect_heldout(cfg, towns_list, drives_per_town, calls, seed, progress, arc_tangent_scale)
+        data = collect_heldout(cfg, towns_list, drives_per_town, calls, seed, progress, arc_tangent_scale,
+                               lane_offset_m)
         src = f"collected: {drives_per_town} expert drives x {calls} calls per town, start-pose seed {seed}"
         if arc_tangent_scale is not None:
             src += f", junction arcs {arc_tangent_scale:g}"
+        if lane_offset_m:
+            src += f", the expert {lane_offset_m:g} m left of the lane centre"
         if save_to:
             save_data(save_to, data, cfg)
     else:
@@ -274,9 +281,12 @@ def sample_waypoints(kind: str, params, pcfg, contexts, key, samples: int = 8, c
 
 
 def final_errors(pred, target) -> dict:
-    """pred (n, S, H, 2), target (n, H, 2) -> per-window min/mean over samples of the final-waypoint error."""
-    e = np.linalg.norm(np.asarray(pred)[:, :, -1] - np.asarray(target)[:, None, -1], axis=-1)  # (n, S)
-    return {"min": e.min(1), "mean": e.mean(1)}
+    """pred (n, S, H, 2), target (n, H, 2) -> per window: min / mean over samples of the final-waypoint
+    error, and "lateral": the samples' mean sideways miss of the final waypoint (robot frame, m,
+    + = left of the expert's), which shows a policy that keeps to one side of the expert's line."""
+    d = np.asarray(pred)[:, :, -1] - np.asarray(target)[:, None, -1]  # (n, S, 2)
+    e = np.linalg.norm(d, axis=-1)  # (n, S)
+    return {"min": e.min(1), "mean": e.mean(1), "lateral": d[..., 1].mean(1)}
 
 
 def _stats(v) -> dict:
@@ -394,17 +404,21 @@ def markdown(res: dict) -> str:
               f"## Policies: min-over-{st['samples']}-samples final-waypoint error (m) and collisions", "",
               f"Final waypoint = {st['horizon']} policy calls (~{st['horizon'] * st['spacing_m']:.0f} m) ahead. "
               f"PF = 100 x collision onsets / policy calls, policy driving alone (one random sample per call), "
-              f"{st['pf_starts']} start poses x {st['pf_calls_per_start']} calls per town.", "",
+              f"{st['pf_starts']} start poses x {st['pf_calls_per_start']} calls per town. Lateral bias = the "
+              f"samples' mean sideways miss of the final waypoint (+ = left of the expert's).", "",
               "| town | windows | ours minFDE mean | ours minFDE median | NoMaD minFDE mean | NoMaD minFDE median "
+              "| ours lateral bias (m) | NoMaD lateral bias (m) "
               "| ours PF (%) | NoMaD PF (%) | ours area (m²) | NoMaD area (m²) |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     pf = res.get("collisions") or {}
     for t in res["towns"]:
         p = res["policy"].get(t, {})
         o, n = p.get("ours", {}).get("min_fde", {}), p.get("nomad", {}).get("min_fde", {})
+        lo, ln = p.get("ours", {}).get("lateral_bias_m", {}), p.get("nomad", {}).get("lateral_bias_m", {})
         po, pn = pf.get("random", {}).get(t, {}), pf.get("nomad", {}).get(t, {})
         lines.append(f"| {t} | {o.get('n', 0)} | {f(o.get('mean'))} | {f(o.get('median'))} | {f(n.get('mean'))} "
-                     f"| {f(n.get('median'))} | {f(po.get('pf_percent'), 1)} | {f(pn.get('pf_percent'), 1)} "
+                     f"| {f(n.get('median'))} | {f(lo.get('mean'))} | {f(ln.get('mean'))} "
+                     f"| {f(po.get('pf_percent'), 1)} | {f(pn.get('pf_percent'), 1)} "
                      f"| {f(po.get('area_m2_mean'), 0)} | {f(pn.get('area_m2_mean'), 0)} |")
     if not pf:
         lines += ["", "*Collision runs skipped (--pf-calls-per-start 0).*"]
@@ -429,6 +443,9 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arc-tangent-scale", type=float, default=None, metavar="S",
                    help="collected held-out drives: the expert's junction-arc shape (ExpertConfig.arc_tangent_scale; "
                         "default the towns' own, 0.9); for a policy trained on data collected with another")
+    p.add_argument("--lane-offset", type=float, default=0.0, metavar="M",
+                   help="collected held-out drives: the expert M metres left of the lane centre "
+                        "(ExpertConfig.lane_offset_m); for a policy trained on data collected so")
     p.add_argument("--img-dir", default=IMG_DIR, help="where the PNG figure goes (default docs/img)")
     p.add_argument("--save-data", default=None, help="write the collected held-out drives to this data folder "
                    "(reuse them with --data DIR --split all)")
@@ -451,6 +468,8 @@ def main(argv=None) -> dict:
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     if args.arc_tangent_scale is not None and not (args.arc_tangent_scale > 0 and args.data is None):
         p.error("--arc-tangent-scale must be > 0 and is for collected held-out drives (not with --data)")
+    if args.lane_offset and not (abs(args.lane_offset) < 1.0 and args.data is None):
+        p.error("--lane-offset must be in (-1, 1) m and is for collected held-out drives (not with --data)")
     if not methods or any(m not in STRATEGY for m in methods):
         raise ValueError(f"--methods must list some of {sorted(STRATEGY)}, got {args.methods!r}")
     from tqdm.auto import tqdm
@@ -461,7 +480,7 @@ def main(argv=None) -> dict:
                                      seed=args.seed)
     data, src = heldout_data(cfg, towns_list, args.data, args.split, args.drives_per_town, args.drive_calls,
                              progress=not args.quiet, max_drives=args.drives_per_town, save_to=args.save_data,
-                             arc_tangent_scale=args.arc_tangent_scale)
+                             arc_tangent_scale=args.arc_tangent_scale, lane_offset_m=args.lane_offset)
     present = town_names_present(data)
     key = jax.random.key(args.seed)
 
@@ -510,7 +529,8 @@ def main(argv=None) -> dict:
             ctx = obs[widx[:, None] + offs]
             wp = sample_waypoints(kind, n2[net], pcfg, ctx, jax.random.fold_in(key, len(out)), args.samples)
             e = final_errors(wp, target)
-            out[kind] = {"min_fde": _stats(e["min"]), "mean_fde": _stats(e["mean"])}
+            out[kind] = {"min_fde": _stats(e["min"]), "mean_fde": _stats(e["mean"]),
+                         "lateral_bias_m": _stats(e["lateral"])}
         out["expert_final_distance_m"] = _stats(np.linalg.norm(target[:, -1], axis=-1))
         pol[t] = out
 

@@ -45,6 +45,7 @@ def test_eval_policy_end_to_end(tmp_path, data_dir):
     e = saved["policy"]["town02"]["ours"]["min_fde"]
     assert e["n"] == 4 and _finite(e["mean"]) and e["mean"] >= 0
     assert e["mean"] <= saved["policy"]["town02"]["ours"]["mean_fde"]["mean"] + 1e-6  # min <= mean over samples
+    assert _finite(saved["policy"]["town02"]["ours"]["lateral_bias_m"]["mean"])
     assert "nomad" not in saved["policy"]["town02"]
 
 
@@ -65,6 +66,29 @@ def test_nomad_min_over_samples_error(data_dir):
     e = eval_policy.final_errors(wp, target)
     np.testing.assert_allclose(e["min"], np.linalg.norm(wp[:, :, -1] - target[:, None, -1], axis=-1).min(1))
     assert np.all(e["min"] <= e["mean"] + 1e-6)
+
+
+def test_lateral_bias_is_the_signed_sideways_miss_in_the_robot_frame():
+    """A plan set shifted 0.4 m left of the expert's (the robot frame's +y) reads +0.4, one to the
+    right -0.4; the sideways miss of samples on both sides averages out while minFDE does not."""
+    target = np.zeros((2, 8, 2))
+    target[..., 0] = np.arange(1, 9)  # straight ahead
+    pred = np.repeat(target[:, None], 3, 1).copy()
+    pred[0, :, :, 1] += 0.4
+    pred[1, :, :, 1] += np.array([-0.4, 0.0, 0.4])[:, None]
+    e = eval_policy.final_errors(pred, target)
+    np.testing.assert_allclose(e["lateral"], [0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(e["min"], [0.4, 0.0], atol=1e-12)
+    left = eval_policy.final_errors(-pred, -target)  # the same plans seen backwards: the signs flip
+    np.testing.assert_allclose(left["lateral"], [-0.4, 0.0], atol=1e-12)
+
+
+def test_heldout_expert_line_options_are_for_collected_drives_only(data_dir):
+    cfg = eval_policy.ccs.build_config("tiny")
+    with pytest.raises(ValueError, match="lane_offset_m"):
+        eval_policy.heldout_data(cfg, ["town02"], data_dir, "val", lane_offset_m=0.4)
+    with pytest.raises(SystemExit):
+        eval_policy.main(["--preset", "tiny", "--lane-offset", "1.5"])
 
 
 def test_heldout_junction_arcs_are_for_collected_drives_only(data_dir):
