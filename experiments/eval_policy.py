@@ -282,11 +282,13 @@ def sample_waypoints(kind: str, params, pcfg, contexts, key, samples: int = 8, c
 
 def final_errors(pred, target) -> dict:
     """pred (n, S, H, 2), target (n, H, 2) -> per window: min / mean over samples of the final-waypoint
-    error, and "lateral": the samples' mean sideways miss of the final waypoint (robot frame, m,
-    + = left of the expert's), which shows a policy that keeps to one side of the expert's line."""
+    error, and "lateral": the sideways miss of the best sample's final waypoint (robot frame, m,
+    + = left of the expert's). The best sample takes the expert's exit, so its miss shows a policy
+    that keeps to one side of the expert's line (a mean over all samples would mix in other exits)."""
     d = np.asarray(pred)[:, :, -1] - np.asarray(target)[:, None, -1]  # (n, S, 2)
     e = np.linalg.norm(d, axis=-1)  # (n, S)
-    return {"min": e.min(1), "mean": e.mean(1), "lateral": d[..., 1].mean(1)}
+    best = e.argmin(1)
+    return {"min": e.min(1), "mean": e.mean(1), "lateral": d[np.arange(len(d)), best, 1]}
 
 
 def _stats(v) -> dict:
@@ -405,7 +407,7 @@ def markdown(res: dict) -> str:
               f"Final waypoint = {st['horizon']} policy calls (~{st['horizon'] * st['spacing_m']:.0f} m) ahead. "
               f"PF = 100 x collision onsets / policy calls, policy driving alone (one random sample per call), "
               f"{st['pf_starts']} start poses x {st['pf_calls_per_start']} calls per town. Lateral bias = the "
-              f"samples' mean sideways miss of the final waypoint (+ = left of the expert's).", "",
+              f"best sample's sideways miss of the final waypoint, mean over windows (+ = left of the expert's).", "",
               "| town | windows | ours minFDE mean | ours minFDE median | NoMaD minFDE mean | NoMaD minFDE median "
               "| ours lateral bias (m) | NoMaD lateral bias (m) "
               "| ours PF (%) | NoMaD PF (%) | ours area (m²) | NoMaD area (m²) |",

@@ -69,18 +69,18 @@ def test_nomad_min_over_samples_error(data_dir):
 
 
 def test_lateral_bias_is_the_signed_sideways_miss_in_the_robot_frame():
-    """A plan set shifted 0.4 m left of the expert's (the robot frame's +y) reads +0.4, one to the
-    right -0.4; the sideways miss of samples on both sides averages out while minFDE does not."""
+    """Plans 0.4 m left of the expert's (the robot frame's +y) read +0.4; the sideways miss is the
+    best sample's, so a sample on another exit (far right) does not pull it."""
     target = np.zeros((2, 8, 2))
     target[..., 0] = np.arange(1, 9)  # straight ahead
     pred = np.repeat(target[:, None], 3, 1).copy()
     pred[0, :, :, 1] += 0.4
-    pred[1, :, :, 1] += np.array([-0.4, 0.0, 0.4])[:, None]
+    pred[1, :, :, 1] += np.array([-0.3, -6.0, 0.8])[:, None]  # best: 0.3 m right; one sample turns right
     e = eval_policy.final_errors(pred, target)
-    np.testing.assert_allclose(e["lateral"], [0.4, 0.0], atol=1e-12)
-    np.testing.assert_allclose(e["min"], [0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(e["lateral"], [0.4, -0.3], atol=1e-12)
+    np.testing.assert_allclose(e["min"], [0.4, 0.3], atol=1e-12)
     left = eval_policy.final_errors(-pred, -target)  # the same plans seen backwards: the signs flip
-    np.testing.assert_allclose(left["lateral"], [-0.4, 0.0], atol=1e-12)
+    np.testing.assert_allclose(left["lateral"], [-0.4, 0.3], atol=1e-12)
 
 
 def test_heldout_expert_line_options_are_for_collected_drives_only(data_dir):
