@@ -7,7 +7,8 @@ no training run used, or the held-out split of a data folder given by --data):
   reconstruction pairs (docs/img/vae_recon.png).
 * Policies (ours = VAE latents -> context transformer -> UNet1D; NoMaD = EfficientNet frames):
   min-over-8-samples final-waypoint error (metres) against the expert's future positions at
-  every held-out window (4 context frames + 8 future frames).
+  every held-out window (4 context frames + 8 future frames), and the best sample's sideways miss
+  of the expert's final waypoint (lateral bias, + = left: a policy that keeps to one side).
 * Collision rate: the policy driving alone (one random sample per call, strategy "random" for ours,
   "nomad" for NoMaD) for --pf-calls-per-start calls from --pf-starts start poses per town
   (`explore.run_episode`, all towns and starts of a policy vmapped in one compiled program, starts
