@@ -83,20 +83,17 @@ def test_lateral_bias_is_the_signed_sideways_miss_in_the_robot_frame():
     np.testing.assert_allclose(left["lateral"], [-0.4, 0.3], atol=1e-12)
 
 
-def test_heldout_expert_line_options_are_for_collected_drives_only(data_dir):
-    cfg = eval_policy.ccs.build_config("tiny")
-    with pytest.raises(ValueError, match="lane_offset_m"):
-        eval_policy.heldout_data(cfg, ["town02"], data_dir, "val", lane_offset_m=0.4)
-    with pytest.raises(SystemExit):
-        eval_policy.main(["--preset", "tiny", "--lane-offset", "1.5"])
-
-
-def test_heldout_junction_arcs_are_for_collected_drives_only(data_dir):
+def test_heldout_expert_options_are_for_collected_drives_only(data_dir):
+    """The expert's junction arcs and line shape collected drives; a data folder has its own."""
     cfg = eval_policy.ccs.build_config("tiny")
     with pytest.raises(ValueError, match="arc_tangent_scale"):
         eval_policy.heldout_data(cfg, ["town02"], data_dir, "val", arc_tangent_scale=1.5)
-    with pytest.raises(SystemExit):  # refused by the CLI before anything is collected or loaded
-        eval_policy.main(["--preset", "tiny", "--arc-tangent-scale", "0"])
+    with pytest.raises(ValueError, match="lane_offset_m"):
+        eval_policy.heldout_data(cfg, ["town02"], data_dir, "val", lane_offset_m=0.4)
+    # refused by the CLI before anything is collected or loaded
+    for bad in (["--arc-tangent-scale", "0"], ["--lane-offset", "1.5"]):
+        with pytest.raises(SystemExit):
+            eval_policy.main(["--preset", "tiny", *bad])
 
 
 def test_label_drift_places_plans_in_the_world():
