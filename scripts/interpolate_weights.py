@@ -6,7 +6,8 @@
 writes `<out-dir>/<name>_<town>.msgpack` (+ manifest) = (1 - alpha) * base + alpha * fine-tune,
 every float leaf, stored as float16 like the shipped weights. alpha = 0 is the base, 1 the
 fine-tune. Both files must hold the same tree (same config); the manifest records both sha256s
-and alpha. A fine-tune that fixes one failure but adds another can keep part of both models'
+and alpha. With --base-is-finetune the base is the town's fine-tune in --base-dir, so two fine-tunes
+of one base net blend. A fine-tune that fixes one failure but adds another can keep part of both models'
 behaviour this way, at no training cost.
 """
 
@@ -50,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--name", default="policy", choices=("policy", "nomad"))
     p.add_argument("--town", required=True, help="the fine-tune's town (<name>_<town>.msgpack)")
     p.add_argument("--base-dir", default="vanderer_jax/weights", help="holds <name>.msgpack, the base")
+    p.add_argument("--base-is-finetune", action="store_true",
+                   help="the base is <base-dir>/<name>_<town>.msgpack, another fine-tune of the same town "
+                        "(a blend of two fine-tunes that share their base net)")
     p.add_argument("--finetune-dir", required=True, help="holds <name>_<town>.msgpack, the fine-tune")
     p.add_argument("--alpha", type=float, required=True, help="0 = base, 1 = fine-tune")
     p.add_argument("--preset", default="cpu")
@@ -67,7 +71,11 @@ def main(argv=None) -> int:
     preset = get_preset(args.preset)
     kind_cfg = {"policy": preset.policy, "nomad": preset.nomad}[args.name]
     tmpl = getattr(pretrained.param_templates(preset, "random"), args.name)
-    base, bm = W.load_weights(args.name, tmpl, expected_config=kind_cfg, weights_dir=args.base_dir)
+    base_ft_path = os.path.join(args.base_dir, f"{args.name}_{args.town}.msgpack")
+    if args.base_is_finetune and not os.path.exists(base_ft_path):
+        p.error(f"--base-is-finetune: no fine-tune {base_ft_path}")  # else the base net would load
+    base, bm = W.load_weights(args.name, tmpl, town=args.town if args.base_is_finetune else None,
+                              expected_config=kind_cfg, weights_dir=args.base_dir)
     ft_path = os.path.join(args.finetune_dir, f"{args.name}_{args.town}.msgpack")
     if not os.path.exists(ft_path):
         p.error(f"no fine-tune {ft_path}")

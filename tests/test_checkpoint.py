@@ -148,6 +148,17 @@ def test_interpolate_weights_mixes_base_and_finetune(tmp_path):
             np.testing.assert_allclose(np.asarray(g, np.float32), w, rtol=2e-3, atol=2e-3)
         assert man["interpolation"]["alpha"] == alpha
         assert man["interpolation"]["finetune_sha256"] != man["interpolation"]["base_sha256"]
+    # two fine-tunes of one town: the base is the town's file in --base-dir, never its base net
+    save_params(bdir / "policy_town01.msgpack", tr.params_as_stored(ft, "float16"), {"config": tiny.policy})
+    assert IW.main(["--preset", "tiny", "--town", "town01", "--base-dir", str(bdir), "--base-is-finetune",
+                    "--finetune-dir", str(fdir), "--alpha", "0.5", "--out-dir", str(odir)]) == 0
+    got, man = W.load_weights("policy", base, town="town01", expected_config=tiny.policy, weights_dir=odir)
+    want = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float16).astype(np.float32) + 1.0, base)
+    for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(np.asarray(g, np.float32), w, rtol=2e-3, atol=2e-3)
+    with pytest.raises(SystemExit):  # no town02 fine-tune in bdir: refused, not the base net
+        IW.main(["--preset", "tiny", "--town", "town02", "--base-dir", str(bdir), "--base-is-finetune",
+                 "--finetune-dir", str(fdir), "--alpha", "0.5", "--out-dir", str(odir)])
     with pytest.raises(SystemExit):
         IW.main(["--town", "town01", "--finetune-dir", str(fdir), "--alpha", "1.5", "--out-dir", str(odir)])
     with pytest.raises(ValueError, match="different trees"):
