@@ -556,3 +556,27 @@ def test_trap_probe_takes_every_lane_end_and_flags_a_car_that_stops(tmp_path):
     assert {"trapped", "moved_last_m", "trapped_node"} <= set(rows[0])
     with pytest.raises(SystemExit):
         TP.main(["--window", "16", "--calls", "16"])
+
+
+def test_executed_vs_candidates_measures_the_executed_plans_distance_to_the_scored_ones(tmp_path):
+    """experiments/executed_vs_candidates.py: per guided, fully scored call, the distance from the
+    executed plan's end to the nearest candidate end; unguided or unscored calls are left out."""
+    import executed_vs_candidates as EVC
+
+    n = 4
+    cand_end = np.zeros((3, n, 2), np.float16)
+    cand_end[:, :, 0] = np.arange(n) * 10.0  # ends at x = 0, 10, 20, 30
+    executed = np.zeros((3, 8, 2), np.float16)
+    executed[0, -1] = (12.0, 0.0)   # 2 m from the candidate at x = 10
+    executed[1, -1] = (0.0, 7.0)    # 7 m from the one at x = 0
+    executed[2, -1] = (55.0, 0.0)   # unguided: left out
+    scores = np.ones((3, n), np.float32)
+    dec = {"cand_end": cand_end, "executed": executed, "scores": scores, "guided": np.array([True, True, False])}
+    np.testing.assert_allclose(EVC.executed_offsets(dec), [2.0, 7.0])
+    partly = scores.copy()
+    partly[1, 0] = -np.inf  # a call whose candidates were not all scored is left out too
+    np.testing.assert_allclose(EVC.executed_offsets(dict(dec, scores=partly)), [2.0])
+    np.savez(tmp_path / "vanderer_town01_s0.decisions.npz", **dec)
+    row = [line for line in EVC.table(str(tmp_path), ["town01", "town02"]).splitlines() if line.startswith("| town")]
+    assert row == ["| town | runs | guided calls | median (m) | share > 5 m | share > 10 m |",
+                   "| town01 | 1 | 2 | 4.50 | 0.500 | 0.000 |"]
