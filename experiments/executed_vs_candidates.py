@@ -1,9 +1,9 @@
 """Does the plan CEM executes lie among the candidates it scored? (from finished runs, no rerun)
 
-Under CEM the executed plan is a fresh sample from the refit noise distribution, not one of the
-scored candidates (`vanderer_jax/guidance/vanderer.py`, `execute`). For every guided call of a sweep's VANDERER runs (their
-`decisions.npz`: candidates' end points and the executed plan, both in the car's frame at the
-call) this measures how far the executed plan's end lies from the nearest candidate's end: a
+Under CEM the executed plan is a fresh sample from the refit noise distribution, as the paper
+has it, not one of the scored candidates (`vanderer_jax/guidance/vanderer.py`, `execute`). For
+every guided call of a sweep's VANDERER runs (their `decisions.npz`: candidates' end points and
+the executed plan, both in the car's frame at the call) this measures how far the executed plan's end lies from the nearest candidate's end: a
 large distance is a plan that no candidate resembled, which guidance never scored.
 
     python experiments/executed_vs_candidates.py --from-runs experiments/results/runs_cpu_full_v9
@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from _common import parser, result_file, write_text
+from _common import parser, result_file, unpack_runs, write_text
 
 
 def executed_offsets(decisions) -> np.ndarray:
@@ -55,8 +55,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if not os.path.isdir(args.from_runs):
         p.error(f"no runs folder {args.from_runs}")
-    from _common import unpack_runs
-
     unpack_runs(args.from_runs)
     write_text(result_file(args, "executed_vs_candidates", "md"), table(args.from_runs, args.towns.split(",")))
     return 0

@@ -6,9 +6,9 @@
 writes `<out-dir>/<name>_<town>.msgpack` (+ manifest) = (1 - alpha) * base + alpha * fine-tune,
 every float leaf, stored as float16 like the shipped weights. alpha = 0 is the base, 1 the
 fine-tune. Both files must hold the same tree (same config); the manifest records both sha256s
-and alpha. With --base-is-finetune the base is the town's fine-tune in --base-dir, so two fine-tunes
-of one base net blend. A fine-tune that fixes one failure but adds another can keep part of both models'
-behaviour this way, at no training cost.
+and alpha. With --base-is-finetune the base is the town's fine-tune in --base-dir, so two
+fine-tunes of one base net blend. A fine-tune that fixes one failure but adds another can keep
+part of both models' behaviour this way, at no training cost.
 """
 
 from __future__ import annotations
