@@ -50,12 +50,18 @@ def moved_last(poses: np.ndarray, window: int) -> np.ndarray:
     return np.linalg.norm(p[..., -1, :] - p[..., -1 - window, :], axis=-1)
 
 
+WHO = {"random": "the policy drives alone (NoMaD*, one sample per call)",
+       "vanderer": "VANDERER drives (guided, its memory empty at the start)"}
+
+
 def markdown(rows, town_names, args, info) -> str:
     lines = [f"# Where the policy gets trapped (`{args.preset}` preset{', ' + args.tag if args.tag else ''})", "",
              f"Every lane whose end node has a way on: the car starts {args.start_before:g} m before the lane's "
-             f"end node and the policy drives alone (NoMaD*, one sample per call) for {args.calls} calls, "
+             f"end node and {WHO[args.method]} for {args.calls} calls, "
              f"{args.repeats} keys per lane. Trapped: moved less than {args.min_move:g} m over the last "
-             f"{args.window} calls. Weights: {args.weights or 'shipped'}. Wall time {info['seconds']:.0f} s.", "",
+             f"{args.window} calls. Weights: {args.weights or 'shipped'}."
+             + (f" Lanes into nodes {args.nodes} only." if args.nodes else "")
+             + f" Wall time {info['seconds']:.0f} s.", "",
              "| town | lanes | drives | trapped | share | nodes trapped at (drives) |", "|---|---|---|---|---|---|"]
     for t in town_names + ["all"]:
         rs = [r for r in rows if t == "all" or r["town"] == t]
@@ -85,6 +91,11 @@ def main(argv=None):
     p.add_argument("--window", type=int, default=4, help="calls over which a trapped car moves < --min-move")
     p.add_argument("--min-move", type=float, default=2.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--method", default="random", choices=("random", "vanderer"),
+                   help="who drives: random = NoMaD* (the policy alone), vanderer = guided, its memory "
+                        "empty at the start")
+    p.add_argument("--nodes", default=None,
+                   help="only the lanes that end at these nodes (comma-separated ids), e.g. 0 for town03's hairpin")
     p.add_argument("--tag", default="")
     p.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "trap_probe"))
     args = p.parse_args(argv)
@@ -92,6 +103,10 @@ def main(argv=None):
         p.error("--calls >= 2, --repeats >= 1, 1 <= --window < --calls and --min-move > 0")
     if args.start_before <= J.CONTEXT_POSES * J.CALL_SPACING_M:
         p.error(f"--start-before must leave room for the context poses (> {J.CONTEXT_POSES * J.CALL_SPACING_M:g} m)")
+    try:
+        nodes = None if args.nodes is None else {int(n) for n in args.nodes.split(",") if n.strip()}
+    except ValueError:
+        p.error(f"--nodes takes comma-separated node ids, got {args.nodes!r}")
     from vanderer_jax.data.collect import parse_towns
 
     town_names = parse_towns(args.towns)
@@ -109,19 +124,26 @@ def main(argv=None):
 
     enable_compilation_cache()
     t0 = time.time()
-    base = get_preset(args.preset).replace(guidance={"strategy": "random"})
+    base = get_preset(args.preset).replace(guidance={"strategy": args.method})
     env = make_env(tuple(town_names), base.env)
     drive, rows = None, []
     for ti, name in enumerate(tqdm(town_names, desc="trap probe", unit="town")):
         town = towns.get_town(name)
+        cfg = base
         if args.random_init:
-            params = pretrained.random_params(base, jax.random.key(0), "random")
+            params = pretrained.random_params(base, jax.random.key(0), args.method)
         else:
-            params, _, _ = pretrained.load_params(base, "random", town=name, weights_dir=args.weights)
+            # the loaded cfg carries the trained VAE's latent scale factor: the policy must see
+            # its latents scaled as in training (the preset's default is 1.0)
+            params, cfg, _ = pretrained.load_params(base, args.method, town=name, weights_dir=args.weights)
         if drive is None:
-            drive = JE.build_drive({"random": base}, env, args.calls)["random"]
+            drive = JE.build_drive({args.method: cfg}, env, args.calls)[args.method]
         # the state's oldest context pose is CONTEXT_POSES calls behind it: start there
         lanes = probe_lanes(town)
+        if nodes is not None:
+            lanes = [i for i in lanes if int(town.lane_edge[i][1]) in nodes]
+        if not lanes:
+            continue
         dist = args.start_before - J.CONTEXT_POSES * J.CALL_SPACING_M
         states = [J.make_state(town, lane, dist=dist) for lane in lanes]
         starts = np.repeat(np.stack([s.context[0] for s in states]), args.repeats, axis=0)

@@ -558,6 +558,41 @@ def test_trap_probe_takes_every_lane_end_and_flags_a_car_that_stops(tmp_path):
         TP.main(["--window", "16", "--calls", "16"])
 
 
+def test_trap_probe_drives_with_the_loaded_config_and_can_probe_one_node_guided(tmp_path, monkeypatch):
+    """The drive is built with the config `load_params` returns (it carries the trained VAE's
+    latent scale factor; the preset's default would feed the policy mis-scaled latents), and
+    `--method vanderer --nodes 0` drives guided into town03's hairpin only."""
+    import jax
+
+    import junction_exits as JE
+    import trap_probe as TP
+    from vanderer_jax import pretrained
+    from vanderer_jax.env import towns
+
+    seen = []
+
+    def fake_load(cfg, strategy, town=None, weights_dir=None, require_hash=True):
+        cfg = cfg.replace(vae={"scale_factor": 1.75})
+        return pretrained.random_params(cfg, jax.random.key(0), strategy), cfg, {}
+
+    build = JE.build_drive
+
+    def spy(cfg_by, env, calls):
+        seen.extend((name, c.vae.scale_factor, c.guidance.strategy) for name, c in cfg_by.items())
+        return build(cfg_by, env, calls)
+
+    monkeypatch.setattr(pretrained, "load_params", fake_load)
+    monkeypatch.setattr(JE, "build_drive", spy)
+    rows = TP.main(["--preset", "tiny", "--towns", "town03", "--method", "vanderer", "--nodes", "0",
+                    "--calls", "2", "--repeats", "1", "--window", "1", "--out", str(tmp_path / "tp")])
+    assert seen == [("vanderer", 1.75, "vanderer")]
+    town = towns.get_town("town03")
+    into_0 = [i for i in TP.probe_lanes(town) if int(town.lane_edge[i][1]) == 0]
+    assert [r["lane"] for r in rows] == into_0 and {r["node"] for r in rows} == {0}
+    with pytest.raises(SystemExit):
+        TP.main(["--nodes", "a,b"])
+
+
 def test_executed_vs_candidates_measures_the_executed_plans_distance_to_the_scored_ones(tmp_path):
     """experiments/executed_vs_candidates.py: per guided, fully scored call, the distance from the
     executed plan's end to the nearest candidate end; unguided or unscored calls are left out."""
