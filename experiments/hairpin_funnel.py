@@ -92,8 +92,54 @@ def scan_runs(path: str, stall_window: int = 50) -> list[dict]:
                      "calls_in_funnel": int(f.sum()),
                      # a stall: in the funnel at the end and not moving (a run that reached its
                      # distance is padded with its last pose, so check where that pose is)
-                     "stalled": bool(f[-1] and moved_end < 3.0)})
+                     "stalled": bool(f[-1] and moved_end < 3.0),
+                     "end_pose": [round(float(v), 2) for v in poses[-1]]})
     return rows
+
+
+def plot(runs_rows, path: str) -> None:
+    """The corner: collidable boxes, lanes, the hairpin routes, the funnel and the stalled ends."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vanderer_jax.env import towns
+
+    town = towns.get_town(TOWN)
+    c = np.asarray(town.nodes[NODE], np.float64)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for q in towns.box_corners_2d(town.collision_boxes):
+        if np.linalg.norm(q.mean(0) - c) < 60:
+            ax.fill(q[:, 0], q[:, 1], color="0.6")
+    for pl in town.lane_polylines:
+        pl = np.asarray(pl)
+        if np.min(np.linalg.norm(pl[:, :2] - c, axis=1)) < 60:
+            ax.plot(pl[:, 0], pl[:, 1], color="0.3", lw=0.6, ls="--")
+    for frm, to in ((6, 5), (5, 6)):
+        r = towns.route_polyline(town, [frm, NODE, to], arc_tangent_scale=1.5)
+        ax.plot(r[:, 0], r[:, 1], color="tab:green", lw=1.2)
+    a = np.linspace(0, 2 * np.pi, 200)
+    ring = c + FUNNEL_RADIUS * np.c_[np.cos(a), np.sin(a)]
+    ring = ring[ring[:, 1] < FUNNEL_Y_MAX]
+    ring = ring[np.argsort(np.arctan2(ring[:, 1] - c[1], ring[:, 0] - c[0]))]  # one arc, west to east
+    ax.fill(ring[:, 0], ring[:, 1], fill=False, edgecolor="tab:red", lw=0.8, ls=":")  # arc + chord
+    stalled = [r for r in runs_rows if r["stalled"]]
+    for r in stalled:
+        x, y, yaw = r["end_pose"]
+        ax.plot(x, y, "o", color="tab:red", ms=4)
+        ax.arrow(x, y, 2.5 * np.cos(yaw), 2.5 * np.sin(yaw), color="tab:red", head_width=0.8, lw=0.6)
+    ax.plot(*c, "k+", ms=10)
+    ax.set_xlim(c[0] - 30, c[0] + 35)
+    ax.set_ylim(c[1] - 25, c[1] + 40)
+    ax.set_aspect("equal")
+    ax.set_title(f"{TOWN} node {NODE}: curbs (grey), hairpin routes (green),\n"
+                 f"the funnel (red dotted) and the {len(stalled)} stalled runs' end poses (red)", fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def plan_states():
@@ -215,6 +261,9 @@ def main(argv=None):
                     {"args": vars(args), "info": info, "runs": runs_rows,
                      "plans": None if plan_rows is None else {"states": plan_rows[0], "shares": plan_rows[1]}},
                     markdown(runs_rows, plan_rows, args, info))
+    if runs_rows:
+        plot(runs_rows, f"{args.out}_{args.preset}.png")
+        print(f"wrote {args.out}_{args.preset}.png")
 
 
 if __name__ == "__main__":

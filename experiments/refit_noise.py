@@ -55,38 +55,50 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def refit_history(key, g, dim: int, calls: int, score_fn=None):
+    """One CEM history as VANDERER runs it (N candidates, L refits of the top r per call, std
+    floored at min_std; `g` a GuidanceConfig), its candidates scored by `score_fn(flat (N, dim),
+    key) -> (N,)` (default: independent normal draws, a score that ranks nothing). Returns
+    (calls + 1, dim): row 0 a draw from the prior, row k the executed noise drawn after k calls."""
+    import jax
+    import jax.numpy as jnp
+
+    from vanderer_jax import cem
+
+    if score_fn is None:
+        score_fn = lambda flat, k: jax.random.normal(k, (flat.shape[0],))  # noqa: E731
+
+    def call(state, k):
+        def refit(st, kk):
+            k_s, k_v = jax.random.split(kk)
+            flat = cem.sample(st, k_s, g.num_candidates)
+            return cem.update(st, flat, score_fn(flat, k_v), g.top_r, g.min_std), None
+        k_it, k_x = jax.random.split(k)
+        state, _ = jax.lax.scan(refit, state, jax.random.split(k_it, g.cem_iters))
+        return state, cem.sample(state, k_x, 1)[0]
+
+    k0, k1 = jax.random.split(key)
+    prior = cem.sample(cem.init(dim), k0, 1)[0]
+    _, after = jax.lax.scan(call, cem.init(dim), jax.random.split(k1, max(calls, 1)))
+    return jnp.concatenate([prior[None], after[:calls]], axis=0)
+
+
 def build(cfg, env, ks):
     """One jitted function: the executed noises after each k of `ks` refit calls -> plans."""
     import jax
     import jax.numpy as jnp
 
-    from vanderer_jax import cem, guidance, policy
+    from vanderer_jax import guidance, policy
 
-    g = cfg.guidance
     H = cfg.policy.horizon
     dim = H * 2
     kmax = max(ks)
-
-    def history(key):
-        """One CEM history under uninformative scores: the executed noise after each call k."""
-        def call(state, k):
-            def refit(st, kk):
-                k_s, k_v = jax.random.split(kk)
-                flat = cem.sample(st, k_s, g.num_candidates)
-                return cem.update(st, flat, jax.random.normal(k_v, (g.num_candidates,)), g.top_r, g.min_std), None
-            k_it, k_x = jax.random.split(k)
-            state, _ = jax.lax.scan(refit, state, jax.random.split(k_it, g.cem_iters))
-            return state, cem.sample(state, k_x, 1)[0]
-        k0, k1 = jax.random.split(key)
-        prior = cem.sample(cem.init(dim), k0, 1)[0]
-        _, after = jax.lax.scan(call, cem.init(dim), jax.random.split(k1, max(kmax, 1)))
-        return jnp.concatenate([prior[None], after], axis=0)  # (kmax + 1, dim): row k = after k calls
 
     def study(params, town_index, poses, key, n_hist):
         frames = jax.vmap(lambda p: env.render_pose(town_index, p))(poses)
         latents = guidance.encode_frames(params, cfg, frames)
         c_t = policy.encode_context(params.policy, cfg.policy, latents)
-        noises = jax.vmap(history)(jax.random.split(key, n_hist))  # (n_hist, kmax + 1, dim)
+        noises = jax.vmap(lambda k: refit_history(k, cfg.guidance, dim, kmax))(jax.random.split(key, n_hist))
         noises = noises[:, jnp.asarray(ks)]  # (n_hist, len(ks), dim)
         x_T = noises.reshape(-1, H, 2)
         wp = policy.actions_to_waypoints(policy.denoise_actions(params.policy, cfg.policy, c_t, x_T, None),

@@ -615,3 +615,68 @@ def test_executed_vs_candidates_measures_the_executed_plans_distance_to_the_scor
     row = [line for line in EVC.table(str(tmp_path), ["town01", "town02"]).splitlines() if line.startswith("| town")]
     assert row == ["| town | runs | guided calls | median (m) | share > 5 m | share > 10 m |",
                    "| town01 | 1 | 2 | 4.50 | 0.500 | 0.000 |"]
+
+
+def test_hairpin_funnel_flags_a_run_that_ends_in_the_funnel_not_one_that_passes(tmp_path):
+    """experiments/hairpin_funnel.py: the funnel is the ground past town03's node 0, not the
+    hairpin route; a run whose car ends there, not moving, is a stall, one that passes through
+    and drives on is an entry only; the plan states lie on the route and straight on past the
+    lane's end."""
+    import hairpin_funnel as HF
+
+    from vanderer_jax.env import towns
+
+    HF.check_geometry()
+    town = towns.get_town("town03")
+    assert HF.in_funnel(np.array([[37.5, 34.1], [40.0, 30.0]])).all()
+    assert not HF.in_funnel(np.array([[40.0, 45.0], [38.3, 57.0], [80.0, 30.0]])).any()
+    for frm, to in ((6, 5), (5, 6)):  # the expert's hairpin never enters it
+        assert not HF.in_funnel(towns.route_polyline(town, [frm, 0, to], arc_tangent_scale=1.5)).any()
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    stuck = np.tile([60.0, 70.0, -2.3], (200, 1))
+    stuck[20:] = [37.5, 34.1, -1.6]  # drives into the funnel at call 20 and stays
+    passing = np.tile([60.0, 70.0, -2.3], (200, 1))
+    passing[50:54] = [39.0, 36.0, 2.0]  # 4 calls in, then out and on
+    passing[54:] = [44.0, 287.0, 1.0]
+    for name, p in (("vanderer_town03_s0", stuck), ("random_town03_s3", passing)):
+        np.savez(runs / f"{name}.decisions.npz", poses=p.astype(np.float32))
+    np.savez(runs / "vanderer_town01_s0.decisions.npz", poses=stuck.astype(np.float32))  # not town03
+    rows = {(r["method"], r["seed"]): r for r in HF.scan_runs(str(runs))}
+    assert set(rows) == {("vanderer", 0), ("random", 3)}
+    assert rows[("vanderer", 0)]["stalled"] and rows[("vanderer", 0)]["first_call"] == 20
+    assert rows[("random", 3)]["entered"] and not rows[("random", 3)]["stalled"]
+    assert rows[("random", 3)]["calls_in_funnel"] == 4
+    states = HF.plan_states()
+    assert len(states) == 2 * (len(HF.ROUTE_OFFSETS_M) + len(HF.STRAIGHT_OFFSETS_M))
+    for kind, frm, ds, p in states:
+        if kind == "straight":  # ds metres on from the approach lane's end, along its last heading
+            end = town.lane_polylines[town.lanes_between(frm, 0)[-1]][-1]
+            assert np.hypot(*(p[-1, :2] - end)) == pytest.approx(ds, abs=1e-3)
+            assert np.allclose(p[:, 2], p[-1, 2])
+    assert not any(HF.in_funnel(p[:, :2]).any() for kind, _, _, p in states if kind == "route")
+    HF.plot(list(rows.values()), str(tmp_path / "f.png"))
+    assert (tmp_path / "f.png").stat().st_size > 0
+
+
+def test_refit_history_under_a_blind_score_keeps_the_prior_and_under_a_ranking_score_moves():
+    """experiments/refit_noise.py's CEM history: with scores independent of the noise the executed
+    draws stay at the prior's norm; the same history with a score that prefers +x on the first
+    coordinate moves the executed noise there (so the study can see a refit that changes it)."""
+    import jax
+    import jax.numpy as jnp
+    import refit_noise as RN
+
+    from vanderer_jax.config import get_preset
+
+    g = get_preset("cpu").guidance
+    dim, calls = 16, 6
+    blind = jax.vmap(lambda k: RN.refit_history(k, g, dim, calls))(jax.random.split(jax.random.key(0), 256))
+    assert blind.shape == (256, calls + 1, dim)
+    norm = np.asarray(jnp.linalg.norm(blind, axis=-1) / np.sqrt(dim))
+    assert abs(np.median(norm[:, 0]) - 1.0) < 0.1  # the prior
+    assert abs(np.median(norm[:, -1]) - 1.0) < 0.2  # still the prior's after 6 blind calls
+    assert abs(float(np.mean(np.asarray(blind)[:, -1, 0]))) < 0.2
+    ranked = jax.vmap(lambda k: RN.refit_history(k, g, dim, calls, score_fn=lambda f, _: f[:, 0]))(
+        jax.random.split(jax.random.key(1), 64))
+    assert float(np.mean(np.asarray(ranked)[:, -1, 0])) > 2.0
