@@ -140,6 +140,18 @@ def approach_states(town_name: str, n_per_town: int, seed: int, dist=(15.0, 30.0
     return out
 
 
+def approach_study(towns_arg: str, preset: str, states_per_town: int, seed: int):
+    """What the approach-state studies share: (town names, the preset, one env over those towns,
+    {town: `approach_states`}) from the comma-separated `towns_arg`."""
+    from vanderer_jax.config import get_preset
+    from vanderer_jax.env import make_env
+
+    town_names = [t for t in towns_arg.split(",") if t]
+    base = get_preset(preset)
+    env = make_env(tuple(town_names), base.env)
+    return town_names, base, env, {t: approach_states(t, states_per_town, seed) for t in town_names}
+
+
 def classify_exit(state: ApproachState, world_xy, min_radius: float | None = None) -> int:
     """Which exit of `state`'s junction the world point (2,) lies in, or -1.
 

@@ -424,17 +424,12 @@ def main(argv=None):
 
     from vanderer_jax import pretrained
     from vanderer_jax.cli import enable_compilation_cache
-    from vanderer_jax.config import get_preset
-    from vanderer_jax.env import make_env
 
     if args.states_per_town < 1 or args.samples < 1 or args.routes < 1 or args.closed_loop < 0 or args.route_noise < 0:
         raise SystemExit("--states-per-town, --samples and --routes must be >= 1, --closed-loop and --route-noise >= 0")
     enable_compilation_cache()
     t0 = time.time()
-    town_names = [t for t in args.towns.split(",") if t]
-    base = get_preset(args.preset)
-    env = make_env(tuple(town_names), base.env)
-    states = {t: J.approach_states(t, args.states_per_town, args.seed) for t in town_names}
+    town_names, base, env, states = J.approach_study(args.towns, args.preset, args.states_per_town, args.seed)
     if args.closed_loop:
         rows = closed_loop(args, town_names, states, base)
         info = {"states": len(rows), "seconds": time.time() - t0}

@@ -171,8 +171,7 @@ def main(argv=None):
 
     from vanderer_jax import pretrained
     from vanderer_jax.cli import enable_compilation_cache
-    from vanderer_jax.config import get_preset
-    from vanderer_jax.env import make_env, towns
+    from vanderer_jax.env import towns
 
     ks = sorted({int(k) for k in args.calls.split(",") if k.strip()})
     if not ks or ks[0] < 0:
@@ -181,10 +180,7 @@ def main(argv=None):
         raise SystemExit("--histories and --states-per-town must be >= 1")
     enable_compilation_cache()
     t0 = time.time()
-    town_names = [t for t in args.towns.split(",") if t]
-    base = get_preset(args.preset)
-    env = make_env(tuple(town_names), base.env)
-    states = {t: J.approach_states(t, args.states_per_town, args.seed) for t in town_names}
+    town_names, base, env, states = J.approach_study(args.towns, args.preset, args.states_per_town, args.seed)
     study, cfg, compile_s, rows = None, base, 0.0, []
     bar = tqdm(total=sum(len(v) for v in states.values()), desc="refit noise", unit="state")
     for ti, town in enumerate(town_names):

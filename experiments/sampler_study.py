@@ -176,16 +176,10 @@ def main(argv=None):
 
     from vanderer_jax import pretrained
     from vanderer_jax.cli import enable_compilation_cache
-    from vanderer_jax.config import get_preset
-    from vanderer_jax.env import make_env
-
     enable_compilation_cache()
     t0 = time.time()
-    town_names = [t for t in args.towns.split(",") if t]
-    base = get_preset(args.preset)
+    town_names, base, env, states = J.approach_study(args.towns, args.preset, args.states_per_town, args.seed)
     n = args.candidates or base.guidance.num_candidates
-    env = make_env(tuple(town_names), base.env)
-    states = {t: J.approach_states(t, args.states_per_town, args.seed) for t in town_names}
     study = None
     rows, compile_s = [], 0.0
     bar = tqdm(total=sum(len(v) for v in states.values()), desc="sampler study", unit="state")
