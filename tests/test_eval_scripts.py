@@ -269,7 +269,9 @@ def test_runs_archive_round_trip_fills_only_missing_runs(tmp_path):
 
 def test_shipped_run_archives_hold_whole_runs():
     """Every shipped archive unpacks to run JSONs that the sweep's reader understands (and, where
-    it ships them, decisions.npz files that numpy reads)."""
+    it ships them, decisions.npz files that numpy reads). Each archive is read as a stream up to
+    its first 10 runs and 3 decision files: xz has no index, so listing a whole archive means
+    decompressing all of it (about a minute over the shipped ones)."""
     import tarfile
 
     import _common
@@ -278,16 +280,21 @@ def test_shipped_run_archives_hold_whole_runs():
     archives = [f for f in os.listdir(results) if f.startswith("runs_") and f.endswith(".txz")]
     assert "runs_cpu.txz" in archives and "runs_cpu_300.txz" in archives
     for a in archives:
-        with tarfile.open(os.path.join(results, a), "r:xz") as tar:
-            members = [m for m in tar.getmembers() if m.isfile() and m.name.endswith(".json")]
-            assert members, f"{a} holds no run"  # a sweep in progress ships the runs it has
-            for m in [m for m in tar.getmembers() if m.name.endswith(".decisions.npz")][:3]:
-                with np.load(io.BytesIO(tar.extractfile(m).read())) as d:
-                    assert {"cand_end", "scores", "executed", "poses"} <= set(d.files)
-            for m in members[:: max(1, len(members) // 10)]:
-                run = json.loads(tar.extractfile(m).read())
-                assert {"method", "town", "seed", "metrics", "config"} <= set(run)
-                assert run["metrics"]["area_m2"] >= 0
+        runs = decisions = 0
+        with tarfile.open(os.path.join(results, a), "r|xz") as tar:
+            for m in tar:
+                if m.isfile() and m.name.endswith(".decisions.npz") and decisions < 3:
+                    with np.load(io.BytesIO(tar.extractfile(m).read())) as d:
+                        assert {"cand_end", "scores", "executed", "poses"} <= set(d.files), (a, m.name)
+                    decisions += 1
+                elif m.isfile() and m.name.endswith(".json") and runs < 10:
+                    run = json.loads(tar.extractfile(m).read())
+                    assert {"method", "town", "seed", "metrics", "config"} <= set(run), (a, m.name)
+                    assert run["metrics"]["area_m2"] >= 0
+                    runs += 1
+                if runs == 10 and decisions == 3:
+                    break
+        assert runs, f"{a} holds no run"  # a sweep in progress ships the runs it has
 
 
 def test_contact_spans_and_slip():
