@@ -140,6 +140,19 @@ def approach_states(town_name: str, n_per_town: int, seed: int, dist=(15.0, 30.0
     return out
 
 
+def study_parser(description: str, states_per_town: int):
+    """The arguments every approach-state study takes (--preset, --towns, --states-per-town,
+    --seed); the study adds its own."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--towns", default="town01,town02,town03,town04,town05")
+    p.add_argument("--states-per-town", type=int, default=states_per_town)
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
 def approach_study(towns_arg: str, preset: str, states_per_town: int, seed: int):
     """What the approach-state studies share: (town names, the preset, one env over those towns,
     {town: `approach_states`}) from the comma-separated `towns_arg`."""

@@ -26,7 +26,6 @@ import glob
 import io
 import os
 import sys
-import tarfile
 import time
 
 import numpy as np
@@ -62,19 +61,19 @@ def check_geometry() -> None:
 
 
 def _run_files(path: str) -> dict[str, bytes]:
-    """{basename: bytes} of the town03 `.decisions.npz` files in a runs folder or archive."""
-    out = {}
-    if os.path.isdir(path):
-        for f in sorted(glob.glob(os.path.join(path, f"*_{TOWN}_s*.decisions.npz"))):
-            with open(f, "rb") as fh:
-                out[os.path.basename(f)] = fh.read()
-    elif path.endswith(".txz") and os.path.exists(path):
-        with tarfile.open(path) as t:
-            for m in t.getmembers():
-                if m.name.endswith(".decisions.npz") and f"_{TOWN}_s" in m.name:
-                    out[os.path.basename(m.name)] = t.extractfile(m).read()
-    else:
+    """{basename: bytes} of the town03 `.decisions.npz` files of a runs folder or of its archive
+    (`X.txz` is folder `X`); the archive's runs that the folder lacks are unpacked first, as the
+    other scripts do (`_common.unpack_runs`)."""
+    from _common import unpack_runs
+
+    folder = path[: -len(".txz")] if path.endswith(".txz") else path
+    if not (os.path.isdir(folder) or os.path.exists(folder + ".txz")):
         raise SystemExit(f"--runs: {path!r} is neither a runs folder nor a .txz archive")
+    unpack_runs(folder)
+    out = {}
+    for f in sorted(glob.glob(os.path.join(folder, f"*_{TOWN}_s*.decisions.npz"))):
+        with open(f, "rb") as fh:
+            out[os.path.basename(f)] = fh.read()
     return out
 
 

@@ -46,7 +46,6 @@ through the junction, not from the net's distribution at the approach.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import sys
@@ -69,13 +68,9 @@ LABEL.update({k + "_route": v + ", by route" for k, v in list(LABEL.items()) if 
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--towns", default="town01,town02,town03,town04,town05")
-    p.add_argument("--states-per-town", type=int, default=50)
+    p = J.study_parser(__doc__.split("\n")[0], states_per_town=50)
     p.add_argument("--samples", type=int, default=32, help="plans per state and sampler")
     p.add_argument("--routes", type=int, default=400, help="expert routes per state")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
     p.add_argument("--tag", default="", help="suffix of the output files (e.g. the weights' name)")
     p.add_argument("--closed-loop", type=int, default=0, metavar="CALLS",

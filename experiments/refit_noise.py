@@ -23,7 +23,6 @@ prior, per k:
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -39,17 +38,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--towns", default="town01,town02,town03,town04,town05")
-    p.add_argument("--states-per-town", type=int, default=10)
+    p = J.study_parser(__doc__.split("\n")[0], states_per_town=10)
     p.add_argument("--histories", type=int, default=64,
                    help="independent CEM histories per state and k (one executed draw each)")
     p.add_argument("--calls", default="0,1,2,4,9",
                    help="k: calls of L refits before the executed draw (0 = the prior; P - 1 is the "
                         "most a distribution is refit before its reset)")
     p.add_argument("--weights", default=None, help="weights folder (default: the shipped ones)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tag", default="")
     p.add_argument("--out", default=os.path.join(HERE, "results", "refit_noise"))
     return p.parse_args(argv)

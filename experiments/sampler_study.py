@@ -20,7 +20,6 @@ Writes <out>_<preset>.json (per state and summary) and <out>_<preset>.md.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -36,13 +35,9 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="cpu")
-    p.add_argument("--towns", default="town01,town02,town03,town04,town05")
-    p.add_argument("--states-per-town", type=int, default=10)
+    p = J.study_parser(__doc__.split("\n")[0], states_per_town=10)
     p.add_argument("--samples", type=int, default=8, help="M: the DDPM grid is M x_T x M chains")
     p.add_argument("--candidates", type=int, default=None, help="N (default: the preset's num_candidates)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=os.path.join(HERE, "results", "sampler_study"))
     return p.parse_args(argv)
 
